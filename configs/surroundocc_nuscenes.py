@@ -1,0 +1,111 @@
+r"""VGGT-Occ on SurroundOcc-nuScenes: the paper's model and recipe (appendix A, Tables 6-7).
+
+Frozen VGGT-1B encoder from a converted checkpoint, 378x672 input, grids 50x50x4 / 100x100x8 / 200x200x16,
+AdamW 1e-4 (wd 0.01), 200 warmup steps, cosine to 1e-6, clip 35, effective batch 36 through gradient
+accumulation, bf16 compute with fp32 master params, EMA 0.999, label smoothing 0.1, scale weights
+[0.5, 0.75, 1.0], 20 epochs.
+
+  python train.py --config configs/surroundocc_nuscenes.py \
+    --config.model.encoder.checkpoint=weights/vggt_1b --config.data.root=data/nuscenes
+
+This file also holds the full config schema; `synthetic_tiny.py` only overrides sizes.
+"""
+
+import ml_collections
+from ml_collections import config_dict
+
+# SurroundOcc-nuScenes has 28130 training samples: 20 epochs at 36 per optimizer step (drop remainder).
+TRAIN_SAMPLES = 28130
+EPOCHS = 20
+EFFECTIVE_BATCH = 36
+
+
+def get_config() -> ml_collections.ConfigDict:
+  """The paper's configuration (every key of the schema in INTERFACES.md)."""
+  config = ml_collections.ConfigDict()
+  config.seed = 0
+  config.workdir = 'runs/surroundocc_nuscenes'
+
+  data = config.data = ml_collections.ConfigDict()
+  data.kind = 'surroundocc'  # 'synthetic' | 'surroundocc'
+  data.root = 'data/nuscenes'
+  data.train_info = 'data/nuscenes_infos_train.pkl'
+  data.val_info = 'data/nuscenes_infos_val.pkl'
+  data.image_size = (378, 672)  # (H, W), 0.42 x 900x1600, multiples of 14
+  data.grid_size = (200, 200, 16)  # finest grid (X, Y, Z)
+  data.pc_range = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
+  data.num_frames = 1  # T; S = 6 T images per sample
+  data.batch_size = EFFECTIVE_BATCH  # global samples per optimizer step (split into train.accum_steps)
+  data.num_workers = 8
+  data.augment = ml_collections.ConfigDict()
+  data.augment.flip = True
+  data.augment.rotate_deg = 5.4
+  data.augment.resize_max = 0.05
+  data.skip_bad_samples = True
+  data.synthetic = ml_collections.ConfigDict()
+  data.synthetic.num_train = 0
+  data.synthetic.num_val = 0
+  data.synthetic.seed = 0
+
+  model = config.model = ml_collections.ConfigDict()
+  model.dtype = 'bfloat16'  # compute dtype; params stay float32
+  model.num_classes = 17
+  enc = model.encoder = ml_collections.ConfigDict()
+  enc.kind = 'vggt'  # 'vggt' | 'dinov2' (Table 5 ablation)
+  enc.img_size = 518
+  enc.patch_size = 14
+  enc.embed_dim = 1024
+  enc.depth = 24
+  enc.num_heads = 16
+  enc.mlp_ratio = 4.0
+  enc.num_register_tokens = 4
+  enc.aa_order = ('frame', 'global')
+  enc.aa_block_size = 1
+  enc.qk_norm = True
+  enc.rope_freq = 100.0
+  enc.init_values = 0.01
+  enc.dino_embed_dim = 1024
+  enc.dino_depth = 24
+  enc.dino_num_heads = 16
+  enc.layers = (4, 11, 17, 23)  # aggregator outputs consumed by the neck
+  enc.remat = False
+  enc.frozen = True
+  enc.checkpoint = config_dict.placeholder(str)  # converted VGGT weights (weights_convert)
+  neck = model.neck = ml_collections.ConfigDict()
+  neck.features = 256
+  neck.out_channels = (256, 512, 1024, 1024)
+  neck.checkpoint = config_dict.placeholder(str)  # depth_head weights for the DPT neck
+  head = model.head = ml_collections.ConfigDict()
+  head.dims = (256, 256, 64)  # S0 = grid/4, S1 = grid/2, S2 = grid
+  head.blocks = (('cross', 'conv', 'cross', 'conv'), ('cross', 'conv', 'conv'), ('conv', 'conv'))
+  head.pada = ml_collections.ConfigDict()
+  head.pada.num_heads = 4
+  head.pada.num_points = 4
+  head.pada.stage1 = True
+  head.pada.stage2 = True
+  head.pada.stage3 = True
+  head.fusion = 'channel_dw'  # 'none'|'add'|'scalar'|'channel'|'channel_dw'|'unet'
+
+  train = config.train = ml_collections.ConfigDict()
+  train.steps = EPOCHS * (TRAIN_SAMPLES // EFFECTIVE_BATCH)  # optimizer steps (15620)
+  train.lr = 1e-4
+  train.warmup_steps = 200
+  train.end_lr = 1e-6
+  train.weight_decay = 0.01
+  train.clip_norm = 35.0
+  train.accum_steps = 4  # micro-batch = data.batch_size / accum_steps
+  train.ema_decay = 0.999
+  train.ema_warmup = False  # True: decay_t = min(ema_decay, (1 + t) / (10 + t))
+  train.log_every = 50
+  train.eval_every = 1000
+  train.eval_batches = -1  # -1: the whole val split
+  train.ckpt_every = 1000
+  train.keep = 3  # the last `keep` checkpoints, plus the best by val mIoU
+  train.max_consecutive_nonfinite = 10
+  train.scale_weights = (0.5, 0.75, 1.0)
+  train.label_smoothing = 0.1
+
+  config.mesh = ml_collections.ConfigDict()
+  config.mesh.data = -1  # -1: every device not used by the other axis
+  config.mesh.fsdp = 1
+  return config

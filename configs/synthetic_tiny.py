@@ -1,0 +1,60 @@
+r"""The default: a tiny VGGT-Occ trained from scratch on synthetic scenes, on CPU, in minutes.
+
+Same schema and recipe as the paper config (`surroundocc_nuscenes.py`) with small sizes:
+112x196 images (8x14 patches), grids 12x12x2 / 24x24x4 / 48x48x8, a 64-dim encoder that is trained.
+
+  python train.py                                   # this config
+  python train.py --config configs/synthetic_tiny.py --config.train.steps=100
+"""
+
+import ml_collections
+
+from configs import surroundocc_nuscenes
+
+
+def get_config() -> ml_collections.ConfigDict:
+  config = surroundocc_nuscenes.get_config()
+  config.workdir = 'runs/synthetic_tiny'
+
+  data = config.data
+  data.kind = 'synthetic'
+  data.root = 'data/synthetic_tiny'
+  data.train_info = 'data/synthetic_tiny/infos_train.pkl'
+  data.val_info = 'data/synthetic_tiny/infos_val.pkl'
+  data.image_size = (112, 196)
+  data.grid_size = (48, 48, 8)
+  data.batch_size = 4
+  data.num_workers = 0
+  data.skip_bad_samples = False
+  data.synthetic.num_train = 256
+  data.synthetic.num_val = 32
+  data.synthetic.seed = 1
+
+  model = config.model
+  model.dtype = 'float32'
+  enc = model.encoder
+  enc.img_size = 196
+  enc.embed_dim = 64
+  enc.depth = 4
+  enc.num_heads = 4
+  enc.dino_embed_dim = 64
+  enc.dino_depth = 2
+  enc.dino_num_heads = 4
+  enc.layers = (0, 1, 2, 3)
+  enc.frozen = False
+  model.neck.features = 32
+  model.neck.out_channels = (16, 32, 64, 64)
+  model.head.dims = (64, 64, 32)
+
+  train = config.train
+  train.steps = 600
+  train.lr = 1e-3
+  train.warmup_steps = 50
+  train.end_lr = 1e-5
+  train.accum_steps = 1
+  train.ema_decay = 0.99
+  train.ema_warmup = True
+  train.log_every = 10
+  train.eval_every = 200
+  train.ckpt_every = 200
+  return config
