@@ -1,0 +1,120 @@
+"""Evaluation over a split: a jitted step (argmax of the finest logits -> confusion counts), summed on device.
+
+`evaluate(model_or_state, loader)` streams a loader (T = 1 or 2 cameras sets per sample, whatever the loader
+yields), accumulates `evaluation.confusion_counts` on device, and returns the SurroundOcc metrics dict.
+`make_predict_fn` is the same forward pass returning the predictions (and the fusion gates) for pictures.
+"""
+
+from typing import Any, Callable, Iterable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import tqdm
+from flax import nnx
+
+from vggt_occ_jax import evaluation
+
+NUM_CAMERAS = 6
+NUM_CLASSES = 17
+INT32_MAX = 2**31 - 1
+MODEL_KEYS = ("images", "intrinsics", "lidar2cam")
+
+
+def eval_graph_and_state(model_or_state) -> tuple[nnx.GraphDef, nnx.State]:
+  """(graphdef, state) to evaluate: an nnx.Module as is, a (graphdef, state) pair, or a train state's EMA.
+
+  A train state is anything with `graphdef` and `ema_state()` (the EMA params merged with the non-param
+  state), see vggt_occ_jax.train.state.
+  """
+  if isinstance(model_or_state, nnx.Module):
+    return nnx.split(model_or_state)
+  if isinstance(model_or_state, tuple) and len(model_or_state) == 2:
+    return model_or_state
+  return model_or_state.graphdef, model_or_state.ema_state()
+
+
+def model_inputs(batch: dict) -> dict:
+  """The model's inputs of a loader batch (numpy or jax), images still uint8 [B,S,H,W,3]."""
+  return {k: batch[k] for k in MODEL_KEYS}
+
+
+def _forward(graphdef, state, inputs, return_gates):
+  model = nnx.merge(graphdef, state)
+  images = inputs["images"].astype(jnp.float32) / 255.0
+  return model(images, inputs["intrinsics"], inputs["lidar2cam"], return_gates=return_gates)
+
+
+def make_predict_fn(graphdef: nnx.GraphDef, *, return_gates: bool = True) -> Callable:
+  """jitted (state, inputs) -> dict(pred=[per scale int32 [B,X_s,Y_s,Z_s]], gates=[...] if asked).
+
+  Predictions are the argmax over the 17 classes of every scale's logits, coarse to fine.
+  """
+
+  @jax.jit
+  def predict(state, inputs):
+    out = _forward(graphdef, state, inputs, return_gates)
+    res = dict(pred=[jnp.argmax(l, axis=-1).astype(jnp.int32) for l in out["logits"]])
+    if return_gates:
+      res["gates"] = out["gates"]
+    return res
+
+  return predict
+
+
+def make_eval_step(graphdef: nnx.GraphDef) -> Callable:
+  """jitted (state, counts [17,3] int, inputs, occ [B,X,Y,Z] uint8) -> counts + this batch's counts.
+
+  `counts` is donated, so the running sum stays on device without copies.
+  """
+
+  def step(state, counts, inputs, occ):
+    logits = _forward(graphdef, state, inputs, False)["logits"][-1]
+    pred = jnp.argmax(logits, axis=-1).astype(jnp.int32)
+    return counts + evaluation.confusion_counts(pred, occ).astype(counts.dtype)
+
+  return jax.jit(step, donate_argnums=1)
+
+
+def _to_host(counts) -> np.ndarray:
+  return np.zeros((NUM_CLASSES, 3), np.int64) if counts is None else np.asarray(jax.device_get(counts), np.int64)
+
+
+def evaluate(model_or_state, loader: Iterable[dict], *, num_batches: int | None = None,
+             eval_step: Callable | None = None, put_batch: Callable[[dict], Any] | None = None,
+             progress: bool = True, desc: str = "eval") -> dict:
+  """Metrics of the (EMA) model over one pass of `loader`.
+
+  Args:
+    model_or_state: see `eval_graph_and_state`.
+    loader: iterable of batches with images, intrinsics, lidar2cam, occ (one epoch, or cut by num_batches).
+    num_batches: stop after this many batches (None: the whole loader).
+    eval_step: a `make_eval_step(graphdef)` to reuse across calls (periodic validation compiles once).
+    put_batch: places a batch dict on devices (e.g. sharded over the mesh); default jnp.asarray.
+  Returns:
+    dict(iou, miou, per_class (16), counts [17,3] list, num_samples, num_frames); fractions in [0,1].
+  """
+  graphdef, state = eval_graph_and_state(model_or_state)
+  step = eval_step or make_eval_step(graphdef)
+  put = put_batch or (lambda b: jax.tree.map(jnp.asarray, b))
+  total = np.zeros((NUM_CLASSES, 3), np.int64)
+  counts, voxels = None, 0  # the device-side int32 running sum and the voxels it holds
+  num_samples, num_frames = 0, None
+  bar = tqdm.tqdm(loader, desc=desc, total=num_batches, disable=not progress, leave=False)
+  for i, batch in enumerate(bar):
+    if num_batches is not None and i >= num_batches:
+      break
+    batch_voxels = int(np.prod(batch["occ"].shape))
+    if counts is None or voxels + batch_voxels > INT32_MAX:  # flush before an int32 count could overflow
+      total += _to_host(counts)
+      counts, voxels = jnp.zeros((NUM_CLASSES, 3), jnp.int32), 0
+    dev = put(dict(model_inputs(batch), occ=batch["occ"]))
+    counts = step(state, counts, model_inputs(dev), dev["occ"])
+    voxels += batch_voxels
+    num_samples += int(batch["occ"].shape[0])
+    num_frames = int(batch["images"].shape[1]) // NUM_CAMERAS
+  bar.close()
+  counts = total + _to_host(counts)
+  result = dict(evaluation.metrics_from_counts(counts))
+  result.update(counts=counts.tolist(), num_samples=num_samples, num_frames=num_frames)
+  return result

@@ -1,0 +1,126 @@
+"""One PNG per evaluated sample: the six camera images, BEV predictions per scale with the fusion gates
+between them (paper Figure 4), the ground truth, and a class legend in the paper's colours.
+
+Layout (RGB, uint8):
+  row 1-2  FRONT_LEFT  FRONT  FRONT_RIGHT / BACK_LEFT  BACK  BACK_RIGHT   (the current time's cameras)
+  row 3    pred S0 | gate L0 | pred S1 | gate L1 | pred S2 (final) | ground truth   (BEV, +y forward up)
+  row 4    class legend
+"""
+
+import os
+
+import cv2
+import numpy as np
+
+from vggt_occ_jax.viz import bev, colors, gates as gates_viz
+
+# Camera index (SurroundOcc order FRONT, FRONT_RIGHT, FRONT_LEFT, BACK, BACK_LEFT, BACK_RIGHT) per mosaic cell.
+CAMERA_GRID = ((2, 0, 1), (4, 3, 5))
+CAMERA_NAMES = ("FRONT", "FRONT_RIGHT", "FRONT_LEFT", "BACK", "BACK_LEFT", "BACK_RIGHT")
+FONT = cv2.FONT_HERSHEY_SIMPLEX
+TITLE_H = 18
+PAD = 4
+BACKGROUND = 255
+
+
+def _titled(img: np.ndarray, title: str) -> np.ndarray:
+  """Puts a title strip of TITLE_H px above an RGB image."""
+  strip = np.full((TITLE_H, img.shape[1], 3), BACKGROUND, np.uint8)
+  cv2.putText(strip, title, (2, TITLE_H - 5), FONT, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+  return np.concatenate([strip, img], 0)
+
+
+def _hstack(tiles: list[np.ndarray]) -> np.ndarray:
+  """Side by side with PAD px gaps, top-aligned, background-filled to the tallest."""
+  height = max(t.shape[0] for t in tiles)
+  out = []
+  for i, t in enumerate(tiles):
+    if i:
+      out.append(np.full((height, PAD, 3), BACKGROUND, np.uint8))
+    out.append(np.pad(t, ((0, height - t.shape[0]), (0, 0), (0, 0)), constant_values=BACKGROUND))
+  return np.concatenate(out, 1)
+
+
+def _vstack(rows: list[np.ndarray]) -> np.ndarray:
+  """Rows with PAD px gaps, left-aligned, background-filled to the widest."""
+  width = max(r.shape[1] for r in rows)
+  out = []
+  for i, r in enumerate(rows):
+    if i:
+      out.append(np.full((PAD, width, 3), BACKGROUND, np.uint8))
+    out.append(np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=BACKGROUND))
+  return np.concatenate(out, 0)
+
+
+def camera_mosaic(images: np.ndarray, width: int) -> np.ndarray:
+  """uint8 [S>=6,H,W,3] (current six cameras first) -> the 2x3 surround mosaic, `width` px wide."""
+  cell_w = (width - 2 * PAD) // 3
+  cell_h = int(round(images.shape[1] * cell_w / images.shape[2]))
+  rows = []
+  for grid_row in CAMERA_GRID:
+    cells = [_titled(cv2.resize(np.asarray(images[c], np.uint8), (cell_w, cell_h), interpolation=cv2.INTER_AREA),
+                     CAMERA_NAMES[c]) for c in grid_row]
+    rows.append(_hstack(cells))
+  return _vstack(rows)
+
+
+def bev_tile(labels: np.ndarray, size: int) -> np.ndarray:
+  """Labels [X,Y,Z] -> `size` x `size` RGB BEV in the paper's colours (nearest upsampling)."""
+  return cv2.resize(bev.bev_image(np.asarray(labels)), (size, size), interpolation=cv2.INTER_NEAREST)
+
+
+def legend(width: int) -> np.ndarray:
+  """The 16 class swatches with names, wrapped to `width` px."""
+  entries = []
+  for k, name in enumerate(colors.CLASS_NAMES, start=1):
+    (tw, _), _ = cv2.getTextSize(name, FONT, 0.35, 1)
+    cell = np.full((14, 14 + tw + 10, 3), BACKGROUND, np.uint8)
+    cell[2:12, 0:10] = colors.CLASS_COLORS[k]
+    cv2.rectangle(cell, (0, 2), (9, 11), (0, 0, 0), 1)
+    cv2.putText(cell, name, (14, 11), FONT, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
+    entries.append(cell)
+  rows, row, used = [], [], 0
+  for e in entries:
+    if row and used + e.shape[1] > width:
+      rows.append(np.concatenate(row, 1))
+      row, used = [], 0
+    row.append(e)
+    used += e.shape[1]
+  rows.append(np.concatenate(row, 1))
+  return _vstack(rows)
+
+
+def sample_report(images: np.ndarray, preds: list[np.ndarray], gt: np.ndarray,
+                  gates: list[np.ndarray] | None = None, *, tile: int = 160, title: str = "") -> np.ndarray:
+  """The per-sample figure as uint8 RGB [H,W,3].
+
+  Args:
+    images: uint8 [S,H,W,3], S = T*6, the current six cameras first (only those are drawn).
+    preds: predicted labels per scale [X_s,Y_s,Z_s], coarse to fine (the last one is the final prediction).
+    gt: finest ground truth [X,Y,Z] (0 free, 1..16, 255 ignore).
+    gates: per fusion level the gate [X_l,Y_l,Z_l(,C)] in [0,1] (L0 = S0->S1, L1 = S1->S2), or None.
+    tile: BEV tile size in px.
+  """
+  gates = list(gates or [])
+  bev_row = []
+  for s, pred in enumerate(preds):
+    name = "pred S%d (final)" % s if s == len(preds) - 1 else "pred S%d" % s
+    bev_row.append(_titled(bev_tile(pred, tile), name))
+    if s < len(gates):
+      heat = gates_viz.gate_heatmap(gates[s], (tile, tile))
+      bar = gates_viz.colorbar(tile)
+      bev_row.append(_titled(np.concatenate([heat, np.full((tile, 2, 3), BACKGROUND, np.uint8), bar], 1),
+                             "gate L%d (coarse=1)" % s))
+  bev_row.append(_titled(bev_tile(gt, tile), "ground truth"))
+  bev_strip = _hstack(bev_row)
+  rows = [camera_mosaic(images[:len(CAMERA_NAMES)], bev_strip.shape[1]), bev_strip, legend(bev_strip.shape[1])]
+  if title:
+    rows.insert(0, _titled(np.zeros((0, bev_strip.shape[1], 3), np.uint8), title))
+  return np.pad(_vstack(rows), ((PAD, PAD), (PAD, PAD), (0, 0)), constant_values=BACKGROUND)
+
+
+def write_png(path: str, rgb: np.ndarray) -> None:
+  """Writes an RGB uint8 image as PNG (creating the folder)."""
+  os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+  if not cv2.imwrite(path, np.ascontiguousarray(rgb[..., ::-1])):
+    raise OSError(f"could not write {path}")
