@@ -18,20 +18,25 @@ from vggt_occ_jax import evaluation
 NUM_CAMERAS = 6
 NUM_CLASSES = 17
 INT32_MAX = 2**31 - 1
+IGNORE = 255
 MODEL_KEYS = ("images", "intrinsics", "lidar2cam")
 
 
-def eval_graph_and_state(model_or_state) -> tuple[nnx.GraphDef, nnx.State]:
-  """(graphdef, state) to evaluate: an nnx.Module as is, a (graphdef, state) pair, or a train state's EMA.
+def eval_graph_and_state(model_or_state) -> tuple[nnx.GraphDef, tuple]:
+  """-> (graphdef, states) with nnx.merge(graphdef, *states) the model to evaluate.
 
-  A train state is anything with `graphdef` and `ema_state()` (the EMA params merged with the non-param
-  state), see vggt_occ_jax.train.state.
+  Accepts an nnx.Module or a (graphdef, states) pair, e.g. from `ema_model_state` for a train state.
   """
   if isinstance(model_or_state, nnx.Module):
-    return nnx.split(model_or_state)
-  if isinstance(model_or_state, tuple) and len(model_or_state) == 2:
-    return model_or_state
-  return model_or_state.graphdef, model_or_state.ema_state()
+    graphdef, state = nnx.split(model_or_state)
+    return graphdef, (state,)
+  graphdef, states = model_or_state
+  return graphdef, tuple(states)
+
+
+def ema_model_state(graphdef: nnx.GraphDef, train_state, frozen) -> tuple[nnx.GraphDef, tuple]:
+  """The EMA model of a `train.state.TrainState` (split by `state.split_model`) as (graphdef, states)."""
+  return graphdef, (train_state.ema, frozen, train_state.rest)
 
 
 def model_inputs(batch: dict) -> dict:
@@ -39,21 +44,21 @@ def model_inputs(batch: dict) -> dict:
   return {k: batch[k] for k in MODEL_KEYS}
 
 
-def _forward(graphdef, state, inputs, return_gates):
-  model = nnx.merge(graphdef, state)
+def _forward(graphdef, states, inputs, return_gates):
+  model = nnx.merge(graphdef, *states)
   images = inputs["images"].astype(jnp.float32) / 255.0
   return model(images, inputs["intrinsics"], inputs["lidar2cam"], return_gates=return_gates)
 
 
 def make_predict_fn(graphdef: nnx.GraphDef, *, return_gates: bool = True) -> Callable:
-  """jitted (state, inputs) -> dict(pred=[per scale int32 [B,X_s,Y_s,Z_s]], gates=[...] if asked).
+  """jitted (states, inputs) -> dict(pred=[per scale int32 [B,X_s,Y_s,Z_s]], gates=[...] if asked).
 
   Predictions are the argmax over the 17 classes of every scale's logits, coarse to fine.
   """
 
   @jax.jit
-  def predict(state, inputs):
-    out = _forward(graphdef, state, inputs, return_gates)
+  def predict(states, inputs):
+    out = _forward(graphdef, states, inputs, return_gates)
     res = dict(pred=[jnp.argmax(l, axis=-1).astype(jnp.int32) for l in out["logits"]])
     if return_gates:
       res["gates"] = out["gates"]
@@ -63,17 +68,28 @@ def make_predict_fn(graphdef: nnx.GraphDef, *, return_gates: bool = True) -> Cal
 
 
 def make_eval_step(graphdef: nnx.GraphDef) -> Callable:
-  """jitted (state, counts [17,3] int, inputs, occ [B,X,Y,Z] uint8) -> counts + this batch's counts.
+  """jitted (states, counts [17,3] int, inputs, occ [B,X,Y,Z] uint8) -> counts + this batch's counts.
 
   `counts` is donated, so the running sum stays on device without copies.
   """
 
-  def step(state, counts, inputs, occ):
-    logits = _forward(graphdef, state, inputs, False)["logits"][-1]
+  def step(states, counts, inputs, occ):
+    logits = _forward(graphdef, states, inputs, False)["logits"][-1]
     pred = jnp.argmax(logits, axis=-1).astype(jnp.int32)
     return counts + evaluation.confusion_counts(pred, occ).astype(counts.dtype)
 
   return jax.jit(step, donate_argnums=1)
+
+
+def pad_batch(batch: dict, size: int) -> dict:
+  """Pads a short (last) batch to `size` samples by repeating its last one with labels 255 (ignored, so the
+  counts are unchanged); keeps one compiled shape and a batch divisible over the mesh."""
+  n = int(batch["occ"].shape[0])
+  if n >= size:
+    return batch
+  out = {k: np.concatenate([v, np.repeat(v[-1:], size - n, 0)]) for k, v in batch.items()}
+  out["occ"][n:] = IGNORE
+  return out
 
 
 def _to_host(counts) -> np.ndarray:
@@ -82,7 +98,7 @@ def _to_host(counts) -> np.ndarray:
 
 def evaluate(model_or_state, loader: Iterable[dict], *, num_batches: int | None = None,
              eval_step: Callable | None = None, put_batch: Callable[[dict], Any] | None = None,
-             progress: bool = True, desc: str = "eval") -> dict:
+             pad_to: int | None = None, progress: bool = True, desc: str = "eval") -> dict:
   """Metrics of the (EMA) model over one pass of `loader`.
 
   Args:
@@ -91,10 +107,11 @@ def evaluate(model_or_state, loader: Iterable[dict], *, num_batches: int | None 
     num_batches: stop after this many batches (None: the whole loader).
     eval_step: a `make_eval_step(graphdef)` to reuse across calls (periodic validation compiles once).
     put_batch: places a batch dict on devices (e.g. sharded over the mesh); default jnp.asarray.
+    pad_to: pad short batches to this many samples (default: the first batch's size), see `pad_batch`.
   Returns:
     dict(iou, miou, per_class (16), counts [17,3] list, num_samples, num_frames); fractions in [0,1].
   """
-  graphdef, state = eval_graph_and_state(model_or_state)
+  graphdef, states = eval_graph_and_state(model_or_state)
   step = eval_step or make_eval_step(graphdef)
   put = put_batch or (lambda b: jax.tree.map(jnp.asarray, b))
   total = np.zeros((NUM_CLASSES, 3), np.int64)
@@ -104,15 +121,17 @@ def evaluate(model_or_state, loader: Iterable[dict], *, num_batches: int | None 
   for i, batch in enumerate(bar):
     if num_batches is not None and i >= num_batches:
       break
+    num_samples += int(batch["occ"].shape[0])
+    num_frames = int(batch["images"].shape[1]) // NUM_CAMERAS
+    pad_to = pad_to or int(batch["occ"].shape[0])
+    batch = pad_batch({k: batch[k] for k in (*MODEL_KEYS, "occ")}, pad_to)
     batch_voxels = int(np.prod(batch["occ"].shape))
     if counts is None or voxels + batch_voxels > INT32_MAX:  # flush before an int32 count could overflow
       total += _to_host(counts)
       counts, voxels = jnp.zeros((NUM_CLASSES, 3), jnp.int32), 0
-    dev = put(dict(model_inputs(batch), occ=batch["occ"]))
-    counts = step(state, counts, model_inputs(dev), dev["occ"])
+    dev = put(batch)
+    counts = step(states, counts, model_inputs(dev), dev["occ"])
     voxels += batch_voxels
-    num_samples += int(batch["occ"].shape[0])
-    num_frames = int(batch["images"].shape[1]) // NUM_CAMERAS
   bar.close()
   counts = total + _to_host(counts)
   result = dict(evaluation.metrics_from_counts(counts))

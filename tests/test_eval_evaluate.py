@@ -1,0 +1,94 @@
+"""evaluate() on a model whose prediction is known gives the hand-counted confusion and metrics."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from vggt_occ_jax.train import evaluate as ev
+
+GRID = (4, 4, 2)
+NUM = 5
+
+
+class TablePredictor(nnx.Module):
+  """Stands in for VGGTOcc: sample b predicts table[id], id = images[b,0,0,0,0] * 255 (a known answer)."""
+
+  def __init__(self, table: np.ndarray):
+    self.table = nnx.Variable(jnp.asarray(table, jnp.int32))
+    self.bias = nnx.Param(jnp.zeros((17,), jnp.float32))  # a param, so EMA-style states have something
+
+  def __call__(self, images, intrinsics, lidar2cam, *, return_gates=False):
+    ids = jnp.round(images[:, 0, 0, 0, 0] * 255).astype(jnp.int32)
+    fine = jax.nn.one_hot(self.table[...][ids], 17) + self.bias[...]
+    coarse = fine[:, ::2, ::2, ::2]
+    out = dict(logits=[coarse, fine])
+    if return_gates:
+      out["gates"] = [jnp.full(coarse.shape[:-1] + (3,), 0.25)]
+    return out
+
+
+def _data(rng):
+  pred = rng.integers(0, 17, (NUM,) + GRID).astype(np.uint8)
+  gt = rng.integers(0, 17, (NUM,) + GRID).astype(np.uint8)
+  gt[rng.random(gt.shape) < 0.2] = 255
+  gt[:, 0, 0, 0] = pred[:, 0, 0, 0]  # some agreement
+  return pred, gt
+
+
+def _batches(gt, batch_size):
+  for start in range(0, len(gt), batch_size):
+    ids = np.arange(start, min(start + batch_size, len(gt)))
+    images = np.zeros((len(ids), 6, 14, 14, 3), np.uint8)
+    images[:, 0, 0, 0, 0] = ids
+    yield dict(images=images, intrinsics=np.tile(np.eye(3, dtype=np.float32), (len(ids), 6, 1, 1)),
+               lidar2cam=np.tile(np.eye(4, dtype=np.float32), (len(ids), 6, 1, 1)), occ=gt[ids],
+               index=ids.astype(np.int32))
+
+
+def _hand_counts(pred, gt):
+  """SurroundOcc's score rows: [tp, gt, pred] for geometry (row 0) and classes 1..16, mask gt != 255."""
+  keep = gt != 255
+  p, g = pred[keep].astype(np.int64), gt[keep].astype(np.int64)
+  rows = [[np.sum((g != 0) & (p != 0)), np.sum(g != 0), np.sum(p != 0)]]
+  rows += [[np.sum((g == j) & (p == j)), np.sum(g == j), np.sum(p == j)] for j in range(1, 17)]
+  return np.asarray(rows, np.int64)
+
+
+@pytest.fixture(scope="module")
+def setup():
+  pred, gt = _data(np.random.default_rng(0))
+  model = TablePredictor(pred)
+  graphdef, _ = ev.eval_graph_and_state(model)
+  return pred, gt, model, ev.make_eval_step(graphdef)
+
+
+def test_evaluate_counts_a_known_prediction(setup):
+  pred, gt, model, step = setup
+  res = ev.evaluate(model, _batches(gt, 2), eval_step=step, progress=False)
+  counts = _hand_counts(pred, gt)
+  np.testing.assert_array_equal(np.asarray(res["counts"]), counts)
+  assert res["num_samples"] == NUM and res["num_frames"] == 1
+  tp, g, p = counts[0]
+  np.testing.assert_allclose(res["iou"], tp / (g + p - tp), rtol=1e-6)  # float32 vs float64 division
+  cls = counts[1:, 0] / (counts[1:, 1] + counts[1:, 2] - counts[1:, 0])
+  np.testing.assert_allclose(res["miou"], cls.mean(), rtol=1e-6)
+
+
+def test_evaluate_flushes_int32_counts_and_stops_at_num_batches(setup, monkeypatch):
+  pred, gt, model, step = setup
+  monkeypatch.setattr(ev, "INT32_MAX", 2 * int(np.prod(GRID)))  # forces a host flush every second batch
+  res = ev.evaluate(model, _batches(gt, 1), eval_step=step, progress=False)
+  np.testing.assert_array_equal(np.asarray(res["counts"]), _hand_counts(pred, gt))
+  res = ev.evaluate(model, _batches(gt, 1), num_batches=3, eval_step=step, progress=False)
+  np.testing.assert_array_equal(np.asarray(res["counts"]), _hand_counts(pred[:3], gt[:3]))
+
+
+def test_predict_fn_returns_per_scale_argmax_and_gates(setup):
+  pred, gt, model, _ = setup
+  graphdef, states = ev.eval_graph_and_state(model)
+  batch = next(_batches(gt, 2))
+  out = ev.make_predict_fn(graphdef)(states, ev.model_inputs(batch))
+  np.testing.assert_array_equal(np.asarray(out["pred"][-1]), pred[:2])
+  assert out["pred"][0].shape == (2, 2, 2, 1) and out["gates"][0].shape == (2, 2, 2, 1, 3)
