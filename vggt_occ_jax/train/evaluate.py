@@ -16,9 +16,9 @@ from flax import nnx
 from vggt_occ_jax import evaluation
 
 NUM_CAMERAS = 6
-NUM_CLASSES = 17
+NUM_CLASSES = evaluation.NUM_CLASSES
+IGNORE = evaluation.IGNORE
 INT32_MAX = 2**31 - 1
-IGNORE = 255
 MODEL_KEYS = ("images", "intrinsics", "lidar2cam")
 
 
@@ -134,6 +134,6 @@ def evaluate(model_or_state, loader: Iterable[dict], *, num_batches: int | None 
     voxels += batch_voxels
   bar.close()
   counts = total + _to_host(counts)
-  result = dict(evaluation.metrics_from_counts(counts))
-  result.update(counts=counts.tolist(), num_samples=num_samples, num_frames=num_frames)
-  return result
+  result = evaluation.iou_from_counts(counts)
+  return dict(iou=result["iou"], miou=result["miou"], per_class=[float(v) for v in result["per_class"]],
+              counts=counts.tolist(), num_samples=num_samples, num_frames=num_frames)
