@@ -1,0 +1,61 @@
+"""The paper's 3-scale total and degenerate levels (no free / no occupied / all ignored)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vggt_occ_jax import losses
+
+
+def _manual_total(logits_list, occ):
+  total = 0.0
+  for lg, w in zip(logits_list, (0.5, 0.75, 1.0)):
+    y = losses.multiscale_labels(occ, occ.shape[1] // lg.shape[1])
+    total += w * (losses.cross_entropy(lg, y, label_smoothing=0.1) + losses.sem_scal_loss(lg, y)
+                  + losses.geo_scal_loss(lg, y) + losses.lovasz_softmax(lg, y))
+  return total
+
+
+def test_paper_total_three_scales():
+  rng = np.random.default_rng(0)
+  occ = rng.choice([0, 0, 0, 1, 4, 11, 16, 255], size=(2, 8, 8, 4)).astype(np.uint8)
+  logits = [jnp.asarray(rng.normal(size=(2, 8 // r, 8 // r, 4 // r, 17)), jnp.float32) for r in (4, 2, 1)]
+  total, parts = jax.jit(losses.occupancy_loss)(logits, jnp.asarray(occ))
+  # Same f32 ops in a different summation order.
+  np.testing.assert_allclose(float(total), float(jax.jit(_manual_total)(logits, jnp.asarray(occ))), rtol=1e-6)
+  np.testing.assert_allclose(float(sum(parts[t] for t in losses.TERMS)), float(total), rtol=1e-6)
+  np.testing.assert_allclose(float(sum(parts[f'scale{s}'] for s in range(3))), float(total), rtol=1e-6)
+
+
+@pytest.mark.parametrize('fill', [0, 7, 255], ids=['all_free', 'all_occupied', 'all_ignored'])
+def test_degenerate_levels_finite(fill):
+  occ = jnp.full((1, 4, 4, 2), fill, jnp.uint8)
+  logits = [jnp.asarray(np.random.default_rng(1).normal(size=(1, 4 // r, 4 // r, 2 // r, 17)), jnp.float32)
+            for r in (2, 1)]
+  f = lambda ls: losses.occupancy_loss(ls, occ, scale_weights=(0.5, 1.0))[0]
+  value, grads = jax.jit(jax.value_and_grad(f))(logits)
+  assert np.isfinite(float(value))
+  assert all(np.isfinite(np.asarray(g)).all() for g in grads)
+  if fill == 255:
+    assert float(value) == 0.0
+
+
+def test_geo_scal_drops_undefined_terms():
+  lg = jnp.asarray(np.random.default_rng(2).normal(size=(1, 2, 2, 2, 17)), jnp.float32)
+  empty = jax.nn.softmax(lg, -1)[..., 0]
+  # No occupied voxel: only specificity = mean empty probability remains.
+  np.testing.assert_allclose(float(losses.geo_scal_loss(lg, jnp.zeros((1, 2, 2, 2), jnp.uint8))),
+                             -np.log(float(empty.mean())), rtol=1e-6)
+
+
+def test_multiscale_noise_wins_and_free():
+  occ = np.zeros((1, 4, 4, 4), np.uint8)
+  occ[0, 0, 0, 0] = 3      # block (0,0,0): 3 then noise at a larger index -> 255
+  occ[0, 1, 1, 1] = 255
+  occ[0, 2, 2, 3] = 9      # block (1,1,1): 9 at index (0,0,1) loses to 5 at (1,0,0)
+  occ[0, 3, 2, 2] = 5
+  got = np.asarray(losses.multiscale_labels(jnp.asarray(occ), 2))
+  expect = np.zeros((1, 2, 2, 2), np.uint8)
+  expect[0, 0, 0, 0], expect[0, 1, 1, 1] = 255, 5
+  np.testing.assert_array_equal(got, expect)

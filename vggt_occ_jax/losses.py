@@ -1,0 +1,197 @@
+"""Occupancy losses, numerically as SurroundOcc / MonoScene / Berman's Lovasz code (channel-last).
+
+Logits are ``[B, X, Y, Z, C]`` (C = 17: 0 free, 1..16 classes), labels ``[B, X, Y, Z]`` integer with
+255 = ignore. Every loss is a mean over the whole batch (no per-image averaging), computed in float32.
+
+Degenerate inputs (differences from the reference, which returns NaN or raises there):
+- no valid (non-255) voxel: every loss is 0 (torch: 0/0 = NaN);
+- ``geo_scal`` with no occupied valid voxel drops its precision and recall terms, with no free valid voxel
+  its specificity term (torch: NaN from 0/0; with no occupied voxel precision is exactly 0 and
+  its BCE saturates at 100 with zero gradient);
+- ``sem_scal`` is already guarded in the reference except when no class is present (all ignored): 0.
+Guards use the double-``where`` pattern, so gradients stay finite too.
+"""
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+
+IGNORE = 255
+
+
+def _bce_one(x):
+  """torch ``binary_cross_entropy(x, 1)``: -log(x), log clamped at -100."""
+  return -jnp.maximum(jnp.log(x), -100.0)
+
+
+def _safe_div(num, den, ok):
+  """num / den where ``ok``, else 0, with finite gradients on both branches."""
+  return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+def _flatten(logits, labels):
+  c = logits.shape[-1]
+  return logits.reshape(-1, c).astype(jnp.float32), labels.reshape(-1).astype(jnp.int32)
+
+
+def cross_entropy(logits, labels, *, class_weights=None, label_smoothing=0.0, ignore_index=IGNORE):
+  """``torch.nn.CrossEntropyLoss(weight, ignore_index, label_smoothing, reduction='mean')``.
+
+  loss_i = (1 - a) w_{y_i} nll_i + (a / C) sum_c w_c (-log p_ic), divided by sum_i w_{y_i} over
+  non-ignored voxels (so a global scale of the weights does not matter).
+  """
+  x, y = _flatten(logits, labels)
+  c = x.shape[-1]
+  valid = y != ignore_index
+  yc = jnp.where(valid, y, 0)
+  logp = jax.nn.log_softmax(x, axis=-1)
+  w = jnp.ones((c,), jnp.float32) if class_weights is None else jnp.asarray(class_weights, jnp.float32)
+  wy = jnp.where(valid, w[yc], 0.0)
+  nll = -jnp.take_along_axis(logp, yc[:, None], axis=-1)[:, 0]
+  per = (1.0 - label_smoothing) * wy * nll
+  if label_smoothing:
+    smooth = -(logp * w).sum(-1) * (label_smoothing / c)
+    per = per + jnp.where(valid, smooth, 0.0)
+  den = wy.sum()
+  return _safe_div(per.sum(), den, den > 0)
+
+
+def sem_scal_loss(logits, labels, *, ignore_index=IGNORE):
+  """SurroundOcc ``sem_scal_loss`` (MonoScene): per present class -log P - log R - log S, mean over them."""
+  x, y = _flatten(logits, labels)
+  c = x.shape[-1]
+  valid = (y != ignore_index).astype(jnp.float32)[:, None]
+  p = jax.nn.softmax(x, axis=-1) * valid
+  t = jax.nn.one_hot(y, c, dtype=jnp.float32) * valid  # 255 -> all-zero row
+  n_t = t.sum(0)
+  n_not = (valid * (1.0 - t)).sum(0)
+  sum_p = p.sum(0)
+  inter = (p * t).sum(0)
+  present = n_t > 0
+  prec = _safe_div(inter, sum_p, present & (sum_p > 0))
+  rec = _safe_div(inter, n_t, present)
+  spec = _safe_div((valid * (1.0 - p) * (1.0 - t)).sum(0), n_not, present & (n_not > 0))
+  loss_c = (jnp.where(present & (sum_p > 0), _bce_one(jnp.where(present & (sum_p > 0), prec, 1.0)), 0.0)
+            + jnp.where(present, _bce_one(jnp.where(present, rec, 1.0)), 0.0)
+            + jnp.where(present & (n_not > 0), _bce_one(jnp.where(present & (n_not > 0), spec, 1.0)), 0.0))
+  count = present.sum()
+  return _safe_div(loss_c.sum(), count.astype(jnp.float32), count > 0)
+
+
+def geo_scal_loss(logits, labels, *, ignore_index=IGNORE):
+  """SurroundOcc ``geo_scal_loss(semantic=True)``: occupied = 1 - softmax[..., 0]; -log P - log R - log S."""
+  x, y = _flatten(logits, labels)
+  valid = (y != ignore_index).astype(jnp.float32)
+  empty = jax.nn.softmax(x, axis=-1)[:, 0]
+  occ = (1.0 - empty) * valid
+  n = (y != 0).astype(jnp.float32) * valid
+  n_occ, n_free = n.sum(), (valid * (1.0 - n)).sum()
+  inter = (n * occ).sum()
+  has_occ, has_free = n_occ > 0, n_free > 0
+  prec = _safe_div(inter, occ.sum(), has_occ)
+  rec = _safe_div(inter, n_occ, has_occ)
+  spec = _safe_div((valid * (1.0 - n) * empty).sum(), n_free, has_free)
+  term = lambda v, ok: jnp.where(ok, _bce_one(jnp.where(ok, v, 1.0)), 0.0)
+  return term(prec, has_occ) + term(rec, has_occ) + term(spec, has_free)
+
+
+def _lovasz_grad(fg_sorted):
+  """Berman's ``lovasz_grad`` along the last axis (fg sorted by descending error)."""
+  gts = fg_sorted.sum(-1, keepdims=True)
+  inter = gts - jnp.cumsum(fg_sorted, -1)
+  union = gts + jnp.cumsum(1.0 - fg_sorted, -1)  # >= 1 everywhere
+  jac = 1.0 - inter / union
+  return jnp.concatenate([jac[..., :1], jac[..., 1:] - jac[..., :-1]], -1)
+
+
+def lovasz_softmax(logits, labels, *, classes='present', ignore=IGNORE, from_probs=False):
+  """Lovasz-softmax (Berman; GaussianFormer's 5-D variant), per_image=False, on softmax(logits).
+
+  classes: 'present' (mean over classes present in the non-ignored labels, 0 if none) or 'all'.
+  ignore: one label or a tuple of labels removed before the loss (e.g. (255, 0) drops free voxels too).
+  Ignored voxels are kept with zero error and sorted last, which leaves every term unchanged (there
+  the Jaccard is constant, so their weight is 0): static shapes, jittable.
+  """
+  x, y = _flatten(logits, labels)
+  c = x.shape[-1]
+  p = x if from_probs else jax.nn.softmax(x, axis=-1)
+  ignore = (ignore,) if isinstance(ignore, int) else tuple(ignore)
+  valid = jnp.ones_like(y, dtype=bool)
+  for v in ignore:
+    valid &= y != v
+  fg = (y[None, :] == jnp.arange(c)[:, None]) & valid[None, :]  # [C, N]
+  fg = fg.astype(jnp.float32)
+  err = jnp.abs(fg - p.T) * valid[None, :]
+  key = jnp.where(valid[None, :], jax.lax.stop_gradient(err), -1.0)
+  perm = jnp.argsort(-key, axis=-1)
+  err_s = jnp.take_along_axis(err, perm, -1)
+  fg_s = jnp.take_along_axis(fg, perm, -1)
+  loss_c = (err_s * jax.lax.stop_gradient(_lovasz_grad(fg_s))).sum(-1)
+  if classes == 'all':
+    return loss_c.mean()
+  if classes != 'present':
+    raise ValueError(f'classes must be "present" or "all", got {classes!r}')
+  present = fg.sum(-1) > 0
+  count = present.sum().astype(jnp.float32)
+  return _safe_div(jnp.where(present, loss_c, 0.0).sum(), count, count > 0)
+
+
+def multiscale_labels(occ, ratio: int):
+  """SurroundOcc ``multiscale_supervision`` from dense labels: [B,X,Y,Z] -> [B,X/r,Y/r,Z/r] (same dtype).
+
+  The coarse label is the label of the non-free child (1..16 or 255) with the largest fine linear index
+  x*Y*Z + y*Z + z (the reference's last-written row); a coarse voxel with only free children is 0.
+  Within a block that index order is the C order of the (dx, dy, dz) offsets, so it is a reshape + argmax.
+  """
+  if ratio == 1:
+    return occ
+  b, x, y, z = occ.shape
+  r = ratio
+  if x % r or y % r or z % r:
+    raise ValueError(f'grid {occ.shape[1:]} not divisible by ratio {r}')
+  blocks = occ.reshape(b, x // r, r, y // r, r, z // r, r).transpose(0, 1, 3, 5, 2, 4, 6)
+  blocks = blocks.reshape(b, x // r, y // r, z // r, r ** 3)
+  rank = jnp.where(blocks != 0, jnp.arange(1, r ** 3 + 1, dtype=jnp.int32), 0)
+  idx = jnp.argmax(rank, axis=-1)
+  lab = jnp.take_along_axis(blocks, idx[..., None], -1)[..., 0]
+  return jnp.where(rank.max(-1) > 0, lab, jnp.zeros_like(lab))
+
+
+TERMS = ('ce', 'sem_scal', 'geo_scal', 'lovasz')
+
+
+def scale_loss(logits, labels, *, terms: Sequence[str] = TERMS, label_smoothing=0.1, class_weights=None):
+  """One scale's terms, unweighted: dict term -> scalar."""
+  fns = dict(
+      ce=lambda: cross_entropy(logits, labels, class_weights=class_weights, label_smoothing=label_smoothing),
+      sem_scal=lambda: sem_scal_loss(logits, labels),
+      geo_scal=lambda: geo_scal_loss(logits, labels),
+      lovasz=lambda: lovasz_softmax(logits, labels),
+  )
+  return {t: fns[t]() for t in terms}
+
+
+def occupancy_loss(logits_list, occ, *, scale_weights=(0.5, 0.75, 1.0), label_smoothing=0.1,
+                   class_weights=None, terms: Sequence[str] = TERMS):
+  """The paper's deep-supervised loss: sum_s w_s * (CE_ls + sem_scal + geo_scal + Lovasz) at scale s.
+
+  logits_list: per scale [B,X_s,Y_s,Z_s,C], coarse to fine; occ: finest labels [B,X,Y,Z] (0 free, 255
+  ignore). Scale s is supervised with ``multiscale_labels(occ, X // X_s)``. With ``terms=('ce',
+  'sem_scal', 'geo_scal')``, ``label_smoothing=0`` and weights 0.5**(L-1-s) this is SurroundOcc's OccHead.loss.
+  Returns (total, dict): ``<term>`` = weighted sum over scales, ``scale<s>`` = weighted total of scale s.
+  """
+  if len(logits_list) != len(scale_weights):
+    raise ValueError(f'{len(logits_list)} scales but {len(scale_weights)} weights')
+  out = {t: jnp.zeros((), jnp.float32) for t in terms}
+  total = jnp.zeros((), jnp.float32)
+  for s, (logits, w) in enumerate(zip(logits_list, scale_weights)):
+    labels = multiscale_labels(occ, occ.shape[1] // logits.shape[1])
+    parts = scale_loss(logits, labels, terms=terms, label_smoothing=label_smoothing,
+                       class_weights=class_weights)
+    scale_total = w * sum(parts.values())
+    out[f'scale{s}'] = scale_total
+    for t in terms:
+      out[t] = out[t] + w * parts[t]
+    total = total + scale_total
+  return total, out
