@@ -1,0 +1,100 @@
+"""The VGGT aggregator: DINOv2 patch tokens + camera/register tokens + alternating frame/global attention.
+
+Per frame the tokens are [camera(1), register(R), patches(hp*wp)]; slot 0 of `camera_token`/`register_token`
+([1, 2, n, C]) goes to frame 0 of every sequence and slot 1 to the others. `depth // aa_block_size` groups
+run, in `aa_order`, `aa_block_size` frame blocks on [B*S, P, C] and `aa_block_size` global blocks on
+[B, S*P, C] (frame-major); output layer j*k+i = concat(frame block j*k+i, global block j*k+i) [B,S,P,2C].
+RoPE positions are per frame (patches from (1, 1), specials at (0, 0)), the same for every frame in global
+attention. The 2 x depth blocks are stacked params scanned by one `lax.scan`, and only the requested layers
+are kept.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from vggt_occ_jax.models.vggt import layers as layers_lib
+from vggt_occ_jax.models.vggt import rope as rope_lib
+from vggt_occ_jax.models.vggt.config import AggregatorConfig
+from vggt_occ_jax.models.vggt.dinov2 import DinoViT, normalize_images, resolve_layers
+
+__all__ = ["Aggregator", "AggregatorConfig"]
+
+
+def _special_tokens(token: jax.Array, b: int, s: int) -> jax.Array:
+  """token [1, 2, n, C] -> [B*S, n, C]: slot 0 for frame 0, slot 1 for frames 1..S-1."""
+  first = jnp.arange(s)[:, None, None] == 0
+  per_frame = jnp.where(first, token[0, 0], token[0, 1])  # [S, n, C]
+  return jnp.broadcast_to(per_frame, (b, *per_frame.shape)).reshape(b * s, *per_frame.shape[1:])
+
+
+class Aggregator(nnx.Module):
+  """VGGT aggregator. Params float32; `dtype` is the compute dtype; `remat` checkpoints every block."""
+
+  def __init__(self, cfg: AggregatorConfig, *, dtype=jnp.float32, remat: bool = False, rngs: nnx.Rngs):
+    self.cfg, self.dtype, self.remat = cfg, dtype, remat
+    c, r = cfg.embed_dim, cfg.num_register_tokens
+    self.patch_embed = DinoViT(cfg, dtype=dtype, remat=remat, rngs=rngs)
+    normal = nnx.initializers.normal(1e-6)
+    self.camera_token = nnx.Param(normal(rngs.params(), (1, 2, 1, c), jnp.float32))
+    self.register_token = nnx.Param(normal(rngs.params(), (1, 2, r, c), jnp.float32))
+    make = lambda rr: layers_lib.Block(
+      c, cfg.num_heads, mlp_ratio=cfg.mlp_ratio, qkv_bias=cfg.qkv_bias, proj_bias=cfg.proj_bias,
+      ffn_bias=cfg.ffn_bias, qk_norm=cfg.qk_norm, init_values=cfg.init_values, norm_eps=1e-5,
+      kernel_init=layers_lib.TORCH_LINEAR_INIT, dtype=dtype, rngs=rr)
+    self.frame_blocks = layers_lib.stacked(cfg.depth, make, rngs)
+    self.global_blocks = layers_lib.stacked(cfg.depth, make, rngs)
+
+  @property
+  def patch_start_idx(self) -> int:
+    return self.cfg.patch_start_idx
+
+  def __call__(self, images: jax.Array, layers: Sequence[int] | None = None) -> tuple[list[jax.Array], int]:
+    """images [B,S,H,W,3] in [0,1] (H, W multiples of patch_size) -> ([B,S,P,2C] per requested layer, 5).
+
+    layers: indices into the `depth` outputs (negative from the end); None = all. Outputs are in `dtype`.
+    """
+    cfg = self.cfg
+    b, s, h, w, _ = images.shape
+    p = cfg.patch_size
+    hp, wp = h // p, w // p
+    patches, _ = self.patch_embed(normalize_images(images).reshape(b * s, h, w, 3))
+    patches = patches[:, self.patch_embed.num_register_tokens + 1:]
+    specials = [_special_tokens(t[...], b, s) for t in (self.camera_token, self.register_token)]
+    x = jnp.concatenate([t.astype(self.dtype) for t in specials] + [patches.astype(self.dtype)], axis=1)
+    n_tok, c = x.shape[1], x.shape[2]
+
+    pos = rope_lib.token_positions((hp, wp), cfg.patch_start_idx)
+    cos, sin = rope_lib.rope_tables(pos, cfg.head_dim, cfg.rope_freq)  # [P, hd]
+    rope = {"frame": (cos, sin), "global": (jnp.tile(cos, (s, 1)), jnp.tile(sin, (s, 1)))}
+    shape = {"frame": (b * s, n_tok, c), "global": (b, s * n_tok, c)}
+
+    k = cfg.aa_block_size
+    keep = resolve_layers(layers, cfg.depth)
+    apply_f, params_f = layers_lib.unstack(self.frame_blocks, k, self.remat)
+    apply_g, params_g = layers_lib.unstack(self.global_blocks, k, self.remat)
+    apply = {"frame": apply_f, "global": apply_g}
+    buf, slot = layers_lib.keep_buffer(cfg.depth, keep, jax.ShapeDtypeStruct((b, s, n_tok, 2 * c), x.dtype))
+
+    def body(carry, xs):
+      x, buf = carry
+      j, group_params = xs
+      outs = {}
+      for kind in cfg.aa_order:
+        x = x.reshape(shape[kind])
+        outs[kind] = []
+        for i in range(k):
+          x = apply[kind](jax.tree.map(lambda a: a[i], group_params[kind]), x, rope[kind])
+          outs[kind].append(x.reshape(b, s, n_tok, c))
+      for i in range(k):
+        layer = jnp.concatenate([outs["frame"][i], outs["global"][i]], axis=-1)
+        buf = jax.lax.dynamic_update_index_in_dim(buf, layer, slot[j * k + i], 0)
+      return (x.reshape(shape["frame"]), buf), None
+
+    xs = (jnp.arange(cfg.depth // k), {"frame": params_f, "global": params_g})
+    (_, buf), _ = jax.lax.scan(body, (x, buf), xs)
+    return [buf[i] for i in range(len(keep))], cfg.patch_start_idx

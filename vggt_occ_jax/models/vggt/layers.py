@@ -1,0 +1,147 @@
+"""Transformer blocks shared by the DINOv2 ViT and the VGGT aggregator, and a stacked (scanned) block chain.
+
+Block (pre-norm): x = x + ls1(attn(norm1(x))); x = x + ls2(mlp(norm2(x))). Attention: qkv Linear with output
+features ordered [q|k|v] x head x hd, optional per-head LayerNorm on q and k (one [hd] affine shared by the
+heads), optional 2D RoPE after it, `attention.attention` on [B, N, heads, hd], proj Linear. MLP: fc1, exact
+GELU, fc2. Params are float32; `dtype` is the compute dtype.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from vggt_occ_jax.models.vggt import attention as attention_lib
+from vggt_occ_jax.models.vggt import rope as rope_lib
+
+# torch's nn.Linear default init (kaiming_uniform(a=sqrt(5)): U(+-1/sqrt(fan_in))); used by aggregator blocks.
+TORCH_LINEAR_INIT = nnx.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+# DINOv2's Linear init.
+DINO_LINEAR_INIT = nnx.initializers.truncated_normal(stddev=0.02)
+
+
+class LayerScale(nnx.Module):
+  """x * gamma, gamma [dim]."""
+
+  def __init__(self, dim: int, init_values: float):
+    self.gamma = nnx.Param(jnp.full((dim,), init_values, jnp.float32))
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    return x * self.gamma[...].astype(x.dtype)
+
+
+class Mlp(nnx.Module):
+  """fc1 -> exact (erf) GELU -> fc2."""
+
+  def __init__(self, dim: int, hidden: int, *, bias: bool, kernel_init, dtype, rngs: nnx.Rngs):
+    kw = dict(use_bias=bias, kernel_init=kernel_init, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+    self.fc1 = nnx.Linear(dim, hidden, **kw)
+    self.fc2 = nnx.Linear(hidden, dim, **kw)
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    return self.fc2(jax.nn.gelu(self.fc1(x), approximate=False))
+
+
+class Attention(nnx.Module):
+  """Multi-head self-attention on [B, N, C] with optional qk LayerNorm (eps 1e-5) and 2D RoPE."""
+
+  def __init__(self, dim: int, num_heads: int, *, qkv_bias: bool, proj_bias: bool, qk_norm: bool, kernel_init,
+               dtype, rngs: nnx.Rngs):
+    self.num_heads = num_heads
+    head_dim = dim // num_heads
+    kw = dict(kernel_init=kernel_init, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+    self.qkv = nnx.Linear(dim, 3 * dim, use_bias=qkv_bias, **kw)
+    norm = lambda: nnx.LayerNorm(head_dim, epsilon=1e-5, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+    self.q_norm = norm() if qk_norm else None
+    self.k_norm = norm() if qk_norm else None
+    self.proj = nnx.Linear(dim, dim, use_bias=proj_bias, **kw)
+
+  def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
+    """x [B, N, C]; rope = (cos, sin) tables [N, hd] or None."""
+    b, n, c = x.shape
+    qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, c // self.num_heads)
+    q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+    if self.q_norm is not None:
+      q, k = self.q_norm(q), self.k_norm(k)
+    if rope is not None:
+      q, k = rope_lib.apply_rope(q, *rope), rope_lib.apply_rope(k, *rope)
+    out = attention_lib.attention(q, k, v)
+    return self.proj(out.reshape(b, n, c))
+
+
+class Block(nnx.Module):
+  """Pre-norm transformer block with LayerScale."""
+
+  def __init__(self, dim: int, num_heads: int, *, mlp_ratio: float, qkv_bias: bool, proj_bias: bool,
+               ffn_bias: bool, qk_norm: bool, init_values: float, norm_eps: float, kernel_init,
+               dtype=jnp.float32, rngs: nnx.Rngs):
+    norm = lambda: nnx.LayerNorm(dim, epsilon=norm_eps, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+    self.norm1 = norm()
+    self.attn = Attention(dim, num_heads, qkv_bias=qkv_bias, proj_bias=proj_bias, qk_norm=qk_norm,
+                          kernel_init=kernel_init, dtype=dtype, rngs=rngs)
+    self.ls1 = LayerScale(dim, init_values)
+    self.norm2 = norm()
+    self.mlp = Mlp(dim, int(dim * mlp_ratio), bias=ffn_bias, kernel_init=kernel_init, dtype=dtype, rngs=rngs)
+    self.ls2 = LayerScale(dim, init_values)
+
+  def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
+    x = x + self.ls1(self.attn(self.norm1(x), rope))
+    return x + self.ls2(self.mlp(self.norm2(x)))
+
+
+def stacked(n: int, make: Callable[[nnx.Rngs], nnx.Module], rngs: nnx.Rngs) -> nnx.Module:
+  """n independent modules made by `make`, their params stacked on a leading axis [n, ...]."""
+
+  @nnx.split_rngs(splits=n)
+  @nnx.vmap(in_axes=(0,), out_axes=0)
+  def create(r):
+    return make(r)
+
+  return create(rngs)
+
+
+def unstack(blocks: nnx.Module, group: int, remat: bool):
+  """Splits a stacked chain for `lax.scan`: (apply(p, h, rope) -> h, params [depth // group, group, ...])."""
+  graphdef, params = nnx.split(blocks)
+  depth = jax.tree.leaves(params)[0].shape[0]
+  params = jax.tree.map(lambda a: a.reshape(depth // group, group, *a.shape[1:]), params)
+
+  def apply(p, h, rope):
+    return nnx.merge(graphdef, p)(h, rope)
+
+  return (jax.checkpoint(apply, prevent_cse=False) if remat else apply), params
+
+
+def keep_buffer(depth: int, keep: Sequence[int], like: jax.ShapeDtypeStruct):
+  """Output buffer [len(keep) + 1, *like.shape] and slot table [depth] for `lax.scan` bodies.
+
+  slot[i] is block i's position in `keep`, or len(keep) (a scratch slot) when block i is not kept, so one
+  scan body writes every step with `dynamic_update_index_in_dim` and only the kept layers stay alive.
+  """
+  table = [len(keep)] * depth
+  for pos, i in enumerate(keep):
+    table[i] = pos
+  return jnp.zeros((len(keep) + 1, *like.shape), like.dtype), jnp.asarray(table, jnp.int32)
+
+
+def run_stacked(blocks: nnx.Module, x: jax.Array, *, keep: Sequence[int] = (), remat: bool = False, rope=None):
+  """x -> block_depth-1(...block_0(x)) with one `lax.scan` (compiled once, whatever the depth).
+
+  Returns (x, kept) with kept [len(keep), *x.shape] the outputs of the blocks whose (static) indices are in
+  `keep`, in that order.
+  """
+  apply, params = unstack(blocks, 1, remat)
+  depth = jax.tree.leaves(params)[0].shape[0]
+  buf, slot = keep_buffer(depth, keep, x)
+
+  def body(carry, xs):
+    h, buf = carry
+    j, p = xs
+    h = apply(jax.tree.map(lambda a: a[0], p), h, rope)
+    return (h, jax.lax.dynamic_update_index_in_dim(buf, h, slot[j], 0)), None
+
+  (x, buf), _ = jax.lax.scan(body, (x, buf), (jnp.arange(depth), params))
+  return x, buf[: len(keep)]
