@@ -1,0 +1,26 @@
+"""The paper's optimizer: clip_by_global_norm -> AdamW with linear warmup and cosine decay.
+
+Gradient accumulation is not an optax wrapper here: the train step averages the gradients of
+`train.accum_steps` micro-batches (a `lax.scan` inside one jitted call), so one call = one optimizer step
+and the schedule counts optimizer steps.
+"""
+
+import ml_collections
+import optax
+
+
+def lr_schedule(train_cfg: ml_collections.ConfigDict) -> optax.Schedule:
+  """0 -> lr linearly over warmup_steps, then cosine to end_lr at `steps`."""
+  return optax.warmup_cosine_decay_schedule(
+      init_value=0.0,
+      peak_value=train_cfg.lr,
+      warmup_steps=train_cfg.warmup_steps,
+      decay_steps=max(train_cfg.steps, train_cfg.warmup_steps + 1),
+      end_value=train_cfg.end_lr)
+
+
+def make_optimizer(train_cfg: ml_collections.ConfigDict) -> optax.GradientTransformation:
+  """clip_by_global_norm(clip_norm) -> AdamW(schedule, weight_decay) on every trainable param (torch default)."""
+  return optax.chain(
+      optax.clip_by_global_norm(train_cfg.clip_norm),
+      optax.adamw(lr_schedule(train_cfg), b1=0.9, b2=0.999, eps=1e-8, weight_decay=train_cfg.weight_decay))
