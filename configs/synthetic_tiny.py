@@ -19,8 +19,8 @@ def get_config() -> ml_collections.ConfigDict:
   data = config.data
   data.kind = 'synthetic'
   data.root = 'data/synthetic_tiny'
-  data.train_info = 'data/synthetic_tiny/infos_train.pkl'
-  data.val_info = 'data/synthetic_tiny/infos_val.pkl'
+  data.train_info = 'infos_train.pkl'  # a bare name lives in data.root
+  data.val_info = 'infos_val.pkl'
   data.image_size = (112, 196)
   data.grid_size = (48, 48, 8)
   data.batch_size = 4
