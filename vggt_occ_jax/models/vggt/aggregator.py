@@ -95,6 +95,7 @@ class Aggregator(nnx.Module):
         buf = jax.lax.dynamic_update_index_in_dim(buf, layer, slot[j * k + i], 0)
       return (x.reshape(shape["frame"]), buf), None
 
-    xs = (jnp.arange(cfg.depth // k), {"frame": params_f, "global": params_g})
+    groups = max(keep) // k + 1 if keep else 0  # later groups feed no requested layer
+    xs = jax.tree.map(lambda a: a[:groups], (jnp.arange(cfg.depth // k), {"frame": params_f, "global": params_g}))
     (_, buf), _ = jax.lax.scan(body, (x, buf), xs)
     return [buf[i] for i in range(len(keep))], cfg.patch_start_idx

@@ -1,0 +1,249 @@
+"""Official VGGT checkpoint -> Flax NNX modules, and the converted (orbax) checkpoint format.
+
+Components of a VGGT state_dict, by key prefix: `aggregator.` (always converted) and the DPT heads
+`point_head.`, `depth_head.`, `track_head.feature_extractor.` (on request). `camera_head.*`, `track_head.*`
+and the heads not asked for are skipped deliberately; any other key is an error.
+
+Converted checkpoint DIR: `DIR/config.json` ({"aggregator": AggregatorConfig fields, "heads": {name: DPTHead
+kwargs}}) and one orbax StandardCheckpointer item per component, `DIR/<component>/`, holding the nnx param
+tree as nested dicts (list indices as strings).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+from collections.abc import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from vggt_occ_jax.models.vggt.aggregator import Aggregator
+from vggt_occ_jax.models.vggt.config import AggregatorConfig
+from vggt_occ_jax.models.vggt.dinov2 import DinoEncoder, DinoViT
+from weights_convert import io, keymap
+
+AGGREGATOR = "aggregator"
+# VGGT's DPT heads: constructor kwargs besides dim_in = 2 * embed_dim (reference section 6).
+HEADS = {
+  "point_head": dict(output_dim=4, activation="inv_log", conf_activation="expp1"),
+  "depth_head": dict(output_dim=2, activation="exp", conf_activation="expp1"),
+  "track_head.feature_extractor": dict(features=128, feature_only=True, down_ratio=2, pos_embed=False),
+}
+# Skipped unless converted: the heads this package does not port, and the DPT heads not asked for.
+SKIPPABLE_PREFIXES = ("camera_head.", "track_head.", "point_head.", "depth_head.")
+CONFIG_FILE = "config.json"
+
+
+def _dpt():
+  from vggt_occ_jax.models.vggt import dpt
+  from weights_convert import dpt_keys
+
+  return dpt, dpt_keys
+
+
+def rules_for(module: nnx.Module) -> list[keymap.Rule]:
+  """The key table of a module: Aggregator, DinoViT / DinoEncoder (standalone DINOv2 keys) or DPTHead."""
+  if isinstance(module, Aggregator):
+    return keymap.aggregator_rules()
+  if isinstance(module, DinoViT):
+    return keymap.dino_rules()
+  if isinstance(module, DinoEncoder):
+    return keymap.dino_rules("patch_embed")
+  dpt, dpt_keys = _dpt()
+  if isinstance(module, dpt.DPTHead):
+    return dpt_keys.dpt_rules()
+  raise TypeError(f"no key table for {type(module).__name__}")
+
+
+def param_shapes(module: nnx.Module) -> dict[keymap.Path, tuple[int, ...]]:
+  """{nnx path: shape} of the module's Params (works on nnx.eval_shape'd modules)."""
+  return {p: tuple(v.shape) for p, v in nnx.to_flat_state(nnx.state(module, nnx.Param))}
+
+
+def _strip(tensors: Mapping[str, object], prefix: str) -> dict[str, object]:
+  return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+
+
+def fill(module: nnx.Module, arrays: Mapping[keymap.Path, np.ndarray]) -> nnx.Module:
+  """Writes {nnx path: array} into the module's Params (in place); returns the module."""
+  nnx.update(module, nnx.from_flat_state({p: jnp.asarray(a, jnp.float32) for p, a in arrays.items()}))
+  return module
+
+
+def convert_module(module: nnx.Module, tensors: Mapping[str, np.ndarray], *, strict: bool = True) -> nnx.Module:
+  """Fills `module` from torch tensors (keys relative to the module). strict=False ignores extra keys."""
+  arrays = keymap.apply_rules(tensors, rules_for(module), param_shapes(module), allow_unexpected=not strict)
+  return fill(module, arrays)
+
+
+# --- building -------------------------------------------------------------------------------------------------
+
+def _resolve_config(config, shapes_fn) -> AggregatorConfig:
+  if isinstance(config, AggregatorConfig):
+    return config
+  if config is None:
+    return AggregatorConfig.from_shapes(shapes_fn())
+  return AggregatorConfig.from_json(config)
+
+
+def build_head(name: str, cfg: AggregatorConfig, *, dtype=jnp.float32, rngs: nnx.Rngs, kwargs=None) -> nnx.Module:
+  dpt, _ = _dpt()
+  return dpt.DPTHead(2 * cfg.embed_dim, **(HEADS[name] if kwargs is None else kwargs), dtype=dtype, rngs=rngs)
+
+
+def abstract(make):
+  """nnx.eval_shape of a module constructor: shapes only, no parameter memory."""
+  return nnx.eval_shape(lambda: make(nnx.Rngs(0)))
+
+
+# --- torch checkpoints ----------------------------------------------------------------------------------------
+
+def check_keys(shapes: Mapping[str, Sequence[int]], config: AggregatorConfig | None = None,
+               heads: Sequence[str] = ()) -> dict[str, int]:
+  """Validates a full state_dict's {key: shape} against abstract modules (no allocation).
+
+  Raises KeyMappingError listing every problem over all components; returns {component: param count} plus
+  "skipped" (the count of deliberately skipped tensors).
+  """
+  cfg = config or AggregatorConfig.from_shapes(shapes)
+  components = {AGGREGATOR: lambda r: Aggregator(cfg, rngs=r)}
+  components.update({h: (lambda r, h=h: build_head(h, cfg, rngs=r)) for h in heads})
+  missing, unexpected, misshaped, counts = [], [], [], {}
+  for name, make in components.items():
+    prefix = name + "."
+    module = abstract(make)
+    try:
+      keymap.apply_rules(_strip(shapes, prefix), rules_for(module), param_shapes(module), shapes_only=True)
+    except keymap.KeyMappingError as e:
+      missing += [f"{name}: {m}" for m in e.missing]
+      unexpected += [prefix + u for u in e.unexpected]
+      misshaped += [prefix + m for m in e.misshaped]
+    counts[name] = sum(int(np.prod(s)) for s in param_shapes(module).values())
+  owned = tuple(n + "." for n in components)
+  rest = [k for k in shapes if not k.startswith(owned)]
+  unexpected += [k for k in rest if not k.startswith(SKIPPABLE_PREFIXES)]
+  counts["skipped"] = sum(int(np.prod(shapes[k])) for k in rest if k.startswith(SKIPPABLE_PREFIXES))
+  if missing or unexpected or misshaped:
+    raise keymap.KeyMappingError(missing, unexpected, misshaped)
+  return counts
+
+
+def convert_checkpoint(checkpoint, output, *, config=None, heads: Sequence[str] = (), overwrite: bool = False):
+  """Torch checkpoint (.safetensors / .pt) -> converted orbax DIR (see the module docstring). Returns DIR."""
+  import orbax.checkpoint as ocp
+
+  output = pathlib.Path(output).absolute()
+  if output.exists() and any(output.iterdir()) and not overwrite:
+    raise FileExistsError(f"{output} is not empty (pass overwrite=True / --overwrite)")
+  cfg = _resolve_config(config, lambda: io.read_shapes(checkpoint))
+  check_keys(io.read_shapes(checkpoint), cfg, heads)
+  tensors = io.read_state_dict(checkpoint)
+  output.mkdir(parents=True, exist_ok=True)
+  ckptr = ocp.StandardCheckpointer()
+  for name in (AGGREGATOR, *heads):
+    module = abstract(lambda r: Aggregator(cfg, rngs=r) if name == AGGREGATOR else build_head(name, cfg, rngs=r))
+    arrays = keymap.apply_rules(_strip(tensors, name + "."), rules_for(module), param_shapes(module))
+    ckptr.save(output / name, _nest(arrays), force=overwrite)
+  ckptr.wait_until_finished()
+  meta = {"aggregator": cfg.to_dict(), "heads": {h: HEADS[h] for h in heads}, "source": str(checkpoint)}
+  (output / CONFIG_FILE).write_text(json.dumps(meta, indent=1))
+  return output
+
+
+# --- converted checkpoints ------------------------------------------------------------------------------------
+
+def _nest(flat: Mapping[keymap.Path, np.ndarray]) -> dict:
+  tree: dict = {}
+  for path, a in flat.items():
+    node = tree
+    for p in path[:-1]:
+      node = node.setdefault(str(p), {})
+    node[str(path[-1])] = a
+  return tree
+
+
+def _flatten(tree, prefix=()) -> dict[keymap.Path, object]:
+  if not isinstance(tree, Mapping):
+    return {prefix: tree}
+  out = {}
+  for k, v in tree.items():
+    out.update(_flatten(v, prefix + (int(k) if k.isdigit() else k,)))
+  return out
+
+
+def is_converted(path) -> bool:
+  path = pathlib.Path(path)
+  return path.is_dir() and (path / CONFIG_FILE).is_file()
+
+
+def restore_component(directory, name: str, shapes: Mapping[keymap.Path, Sequence[int]]):
+  """{nnx path: array} of one component of a converted DIR, restored against the expected shapes."""
+  import orbax.checkpoint as ocp
+
+  item = pathlib.Path(directory).absolute() / name
+  if not item.is_dir():
+    raise FileNotFoundError(f"{item}: component {name!r} was not converted")
+  dev = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
+  target = _nest({p: jax.ShapeDtypeStruct(tuple(s), jnp.float32, sharding=dev) for p, s in shapes.items()})
+  return _flatten(ocp.StandardCheckpointer().restore(item, target))
+
+
+# --- public entry points ---------------------------------------------------------------------------------------
+
+def load_aggregator(checkpoint, config=None, *, dtype=jnp.float32, remat: bool = False, seed: int = 0) -> Aggregator:
+  """A ready Aggregator from a converted DIR, a .safetensors or a .pt (config: AggregatorConfig, json path,
+  or None = the DIR's config.json / inferred from tensor shapes)."""
+  if is_converted(checkpoint) and config is None:
+    config = AggregatorConfig.from_dict(json.loads((pathlib.Path(checkpoint) / CONFIG_FILE).read_text())[AGGREGATOR])
+  config = _resolve_config(config, lambda: io.read_shapes(checkpoint))
+  model = Aggregator(config, dtype=dtype, remat=remat, rngs=nnx.Rngs(seed))
+  return load_into(model, checkpoint, prefix=AGGREGATOR + ".")
+
+
+def load_into(model_or_state, checkpoint, prefix: str = "aggregator.", *, strict: bool = True):
+  """Loads a component of a checkpoint into a module (in place, returned) or into an nnx.State (returned).
+
+  checkpoint: a torch file (keys under `prefix` are used, e.g. "aggregator.", "depth_head.",
+  "aggregator.patch_embed." for a DinoViT / DinoEncoder, "" for a standalone DINOv2 state_dict) or a converted
+  DIR (the first part of `prefix` names the component, the rest a sub-module path in it). The target's type
+  picks the key table (Aggregator, DinoViT, DinoEncoder, DPTHead); for an nnx.State, pass the module's graph
+  via nnx.split first and give `model_or_state=(graphdef, state)`. strict=False ignores checkpoint tensors the
+  target has no param for (e.g. a neck without the DPT output convs); missing ones are always an error.
+  """
+  if isinstance(model_or_state, tuple):
+    graphdef, state = model_or_state
+    module = nnx.merge(graphdef, state)
+    load_into(module, checkpoint, prefix, strict=strict)
+    return nnx.state(module)
+  module = model_or_state
+  if is_converted(checkpoint):
+    return fill(module, _restore_sub(module, checkpoint, prefix, strict))
+  return convert_module(module, _strip(io.read_state_dict(checkpoint, prefix), prefix), strict=strict)
+
+
+def _restore_sub(module, directory, prefix: str, strict: bool):
+  """Params of `module` from component/sub-path `prefix` of a converted DIR."""
+  name, *sub = [p for p in prefix.split(".") if p]
+  meta = json.loads((pathlib.Path(directory) / CONFIG_FILE).read_text())
+  if name not in (AGGREGATOR, *meta["heads"]):
+    raise FileNotFoundError(f"{directory} has no component {name!r} (converted: {[AGGREGATOR, *meta['heads']]})")
+  sub = keymap.parse_path(".".join(sub)) if sub else ()
+  if isinstance(module, DinoEncoder) and sub == ("patch_embed",):
+    sub = ()  # DinoEncoder holds the ViT at .patch_embed, like the Aggregator
+  want = param_shapes(module)
+  cfg = AggregatorConfig.from_dict(meta[AGGREGATOR])
+  make = (lambda r: Aggregator(cfg, rngs=r)) if name == AGGREGATOR else (
+    lambda r: build_head(name, cfg, rngs=r, kwargs=meta["heads"][name]))
+  full = param_shapes(abstract(make))
+  stored = restore_component(directory, name, full)
+  stored = {p[len(sub):]: a for p, a in stored.items() if p[:len(sub)] == sub}
+  missing = [keymap.path_str(p) for p in want if p not in stored]
+  misshaped = [f"{keymap.path_str(p)}: {stored[p].shape} stored, model wants {s}" for p, s in want.items()
+               if p in stored and tuple(stored[p].shape) != s]
+  unexpected = [keymap.path_str(p) for p in stored if p not in want] if strict else []
+  if missing or misshaped or unexpected:
+    raise keymap.KeyMappingError(missing, unexpected, misshaped)
+  return {p: stored[p] for p in want}

@@ -1,0 +1,50 @@
+"""CLI: python -m weights_convert.verify --checkpoint W --config CONFIG.json --inputs INPUTS.npz
+       --reference OUTPUTS.npz [--atol A] [--dtype float32|bfloat16]
+
+Runs the Flax aggregator on `images` [B,S,3,H,W] (torch layout, as the fixtures) and compares every
+`layer_XX` of the reference. Prints max abs / relative (to max |ref|) error per layer, then
+`max_abs_err=<value>`; exits 0 only when that is <= atol and patch_start_idx matches.
+"""
+
+import argparse
+import sys
+
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from weights_convert import core
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument("--checkpoint", required=True, help="converted DIR, .safetensors or .pt")
+  ap.add_argument("--config", default=None, help="config.json (default: the DIR's, or from shapes)")
+  ap.add_argument("--inputs", required=True)
+  ap.add_argument("--reference", required=True)
+  ap.add_argument("--atol", type=float, default=2e-5, help="default 2e-5: float32 port vs float32 torch")
+  ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+  args = ap.parse_args(argv)
+
+  model = core.load_aggregator(args.checkpoint, args.config, dtype=jnp.dtype(args.dtype))
+  images = np.load(args.inputs)["images"].transpose(0, 1, 3, 4, 2)  # [B,S,3,H,W] -> [B,S,H,W,3]
+  ref = np.load(args.reference)
+  names = sorted(k for k in ref.files if k.startswith("layer_"))
+  layers = [int(n.split("_")[1]) for n in names]
+  outs, patch_start_idx = nnx.jit(lambda m, x: m(x, layers))(model, jnp.asarray(images, jnp.float32))
+  worst = 0.0
+  for name, out in zip(names, outs):
+    diff = np.abs(np.asarray(out, np.float32) - ref[name])
+    scale = max(float(np.abs(ref[name]).max()), 1e-12)
+    worst = max(worst, float(diff.max()))
+    print(f"{name} shape={tuple(out.shape)} max_abs={diff.max():.3e} max_rel={diff.max() / scale:.3e}")
+  ok = worst <= args.atol
+  if "patch_start_idx" in ref.files and int(ref["patch_start_idx"]) != patch_start_idx:
+    print(f"patch_start_idx {patch_start_idx} != reference {int(ref['patch_start_idx'])}")
+    ok = False
+  print(f"max_abs_err={worst:.6e}")
+  return 0 if ok else 1
+
+
+if __name__ == "__main__":
+  sys.exit(main())
