@@ -1,0 +1,63 @@
+"""Numerics of every attention implementation against the fp32 reference."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vggt_occ_jax.models.vggt import attention as attn
+
+SHAPES = [(2, 37, 3, 16), (1, 130, 2, 64), (3, 8, 1, 8)]
+
+
+def _qkv(shape, seed=0):
+  keys = jax.random.split(jax.random.key(seed), 3)
+  # Scale 2 makes the softmax peaked enough that a wrong max-shift or normalisation shows.
+  return [2.0 * jax.random.normal(k_, shape, jnp.float32) for k_ in keys]
+
+
+def _torch_sdpa(q, k, v):
+  torch = pytest.importorskip("torch")
+  t = [torch.from_numpy(np.asarray(x)).permute(0, 2, 1, 3) for x in (q, k, v)]
+  return torch.nn.functional.scaled_dot_product_attention(*t).permute(0, 2, 1, 3).numpy()
+
+
+@pytest.mark.parametrize("shape", SHAPES, ids=str)
+def test_reference_matches_torch_sdpa(shape):
+  q, k, v = _qkv(shape)
+  # fp32 rounding of logits up to ~30 (scale-2 inputs, hd 64) through exp: ~1e-5 on outputs of ~4.
+  np.testing.assert_allclose(attn.attention_reference(q, k, v), _torch_sdpa(q, k, v), atol=3e-5)
+
+
+@pytest.mark.parametrize("block", [None, 8, 24, 1000])
+@pytest.mark.parametrize("shape", SHAPES, ids=str)
+def test_chunked_fp32(shape, block):
+  q, k, v = _qkv(shape)
+  out = jax.jit(lambda a, b, c: attn.attention_chunked(a, b, c, block=block))(q, k, v)
+  assert out.shape == q.shape and out.dtype == jnp.float32
+  # Same maths, different summation order / deferred normalisation: fp32 rounding (see above).
+  np.testing.assert_allclose(out, attn.attention_reference(q, k, v), atol=3e-5)
+
+
+@pytest.mark.parametrize("impl", ["reference", "chunked", "auto"])
+def test_bf16(impl):
+  q, k, v = _qkv((2, 50, 2, 32), seed=1)
+  qb, kb, vb = (x.astype(jnp.bfloat16) for x in (q, k, v))
+  ref = attn.attention_reference(*(x.astype(jnp.float32) for x in (qb, kb, vb)))
+  out = attn.attention(qb, kb, vb, impl=impl)
+  assert out.dtype == jnp.bfloat16
+  # Same bf16-rounded inputs; bf16 probabilities (2^-9 rel. each) give |err| <= ~2^-8 * max|v| (~8) + output
+  # rounding (2^-9 rel.).
+  np.testing.assert_allclose(np.asarray(out, np.float32), ref, rtol=1e-2, atol=4e-2)
+
+
+def test_query_block_is_balanced_and_bounded():
+  blk = attn._query_block(6, 3486, attn._BLOCK_BYTES)
+  assert blk % 8 == 0 and 4 * 6 * 3486 * blk <= attn._BLOCK_BYTES + 4 * 6 * 3486 * 8
+  assert attn._query_block(1, 10, attn._BLOCK_BYTES) == 10
+
+
+def test_unknown_impl():
+  q, k, v = _qkv((1, 4, 1, 8))
+  with pytest.raises(ValueError):
+    attn.attention(q, k, v, impl="nope")
