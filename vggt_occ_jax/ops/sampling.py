@@ -1,0 +1,91 @@
+"""Bilinear gather sampling with ``grid_sample`` semantics and mmcv-layout multi-scale deformable sampling.
+
+Semantics (= ``F.grid_sample(mode='bilinear', padding_mode='zeros', align_corners=False)`` on grid = 2 loc - 1,
+= mmcv's MSDA kernel): a location (x, y) in [0, 1] (normalised by the map's W, H) sits at pixel
+(x W - 0.5, y H - 0.5), pixel centres at integer + 0.5 of the [0, 1] range; each of the 4 neighbouring taps
+contributes its bilinear weight if it lies inside the map, else zero.
+
+Implementation: every sample becomes 4 (row index, weight) taps; one row gather from the flattened value and a
+weighted sum over taps. No one-hot matrices: memory is linear in the number of samples. Derivatives with
+respect to value (a scatter-add), locations (through the bilinear weights) and weights come from autodiff.
+"""
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+
+
+def _bilinear_taps(locations: jax.Array, height, width) -> tuple[jax.Array, jax.Array]:
+  """locations [..., 2] (x, y) in [0, 1]; height, width broadcastable to [...].
+
+  Returns (index [..., 4] int32 into the row-major (h, w) map, weight [..., 4]); outside taps get weight 0
+  and a clamped (in-range) index.
+  """
+  x = locations[..., 0] * width - 0.5
+  y = locations[..., 1] * height - 0.5
+  # Far outside the map every tap is zero either way; clamping keeps the int32 casts in range.
+  x = jnp.clip(x, -2.0, width + 1.0)
+  y = jnp.clip(y, -2.0, height + 1.0)
+  x0, y0 = jnp.floor(x), jnp.floor(y)
+  fx, fy = x - x0, y - y0
+  x0, y0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
+  indices, weights = [], []
+  for dy in (0, 1):
+    for dx in (0, 1):
+      xi, yi = x0 + dx, y0 + dy
+      inside = (xi >= 0) & (xi < width) & (yi >= 0) & (yi < height)
+      w = (fx if dx else 1 - fx) * (fy if dy else 1 - fy)
+      weights.append(jnp.where(inside, w, jnp.zeros_like(w)))
+      indices.append(jnp.clip(yi, 0, height - 1) * width + jnp.clip(xi, 0, width - 1))
+  return jnp.stack(indices, -1), jnp.stack(weights, -1)
+
+
+def _gather_weighted(table: jax.Array, rows: jax.Array, weights: jax.Array) -> jax.Array:
+  """sum_k weights[..., k] * table[rows[..., k]]: table [R, C], rows/weights [..., K] -> [..., C].
+
+  Products and the sum are float32 (or wider) whatever the table's dtype; the result has the table's dtype.
+  """
+  acc = jnp.promote_types(jnp.promote_types(table.dtype, weights.dtype), jnp.float32)
+  gathered = table.at[rows].get(mode="promise_in_bounds")  # rows are in range by construction
+  out = jnp.sum(weights.astype(acc)[..., None] * gathered.astype(acc), axis=-2)
+  return out.astype(table.dtype)
+
+
+def bilinear_sample(image: jax.Array, locations: jax.Array) -> jax.Array:
+  """image [B, H, W, C], locations [B, ..., 2] (x, y) in [0, 1] -> [B, ..., C] (grid_sample semantics)."""
+  b, h, w, c = image.shape
+  index, weight = _bilinear_taps(locations, h, w)
+  batch = jnp.arange(b, dtype=jnp.int32).reshape((b,) + (1,) * (index.ndim - 1))
+  return _gather_weighted(image.reshape(b * h * w, c), batch * (h * w) + index, weight)
+
+
+def ms_deform_sample(value: jax.Array, spatial_shapes: Sequence[tuple[int, int]], locations: jax.Array,
+                     weights: jax.Array) -> jax.Array:
+  """Multi-scale deformable sampling in mmcv's layout (``multi_scale_deformable_attn_pytorch``).
+
+  value [B, sum_l H_l W_l, heads, dh] (levels concatenated, each row-major (h, w)); spatial_shapes static
+  ((H_l, W_l), ...); locations [B, Q, heads, L, P, 2] (x, y) in [0, 1]; weights [B, Q, heads, L, P].
+  Returns [B, Q, heads * dh] (head-major channels).
+  """
+  b, s, heads, dh = value.shape
+  shapes = tuple((int(h), int(w)) for h, w in spatial_shapes)
+  num_levels = len(shapes)
+  if locations.shape[3] != num_levels or sum(h * w for h, w in shapes) != s:
+    raise ValueError(f"spatial_shapes {shapes} do not match value {value.shape} / locations {locations.shape}")
+  starts, offset = [], 0
+  for h, w in shapes:
+    starts.append(offset)
+    offset += h * w
+  level = (1, 1, 1, num_levels, 1)  # broadcast per-level constants against locations[..., 0]
+  height = jnp.asarray([h for h, _ in shapes], jnp.int32).reshape(level)
+  width = jnp.asarray([w for _, w in shapes], jnp.int32).reshape(level)
+  index, tap_weight = _bilinear_taps(locations, height, width)  # [B, Q, heads, L, P, 4]
+  index = index + jnp.asarray(starts, jnp.int32).reshape(level + (1,))
+  tap_weight = tap_weight * weights[..., None].astype(tap_weight.dtype)
+  q = locations.shape[1]
+  batch = jnp.arange(b, dtype=jnp.int32).reshape(b, 1, 1, 1)
+  head = jnp.arange(heads, dtype=jnp.int32).reshape(1, 1, heads, 1)
+  rows = (batch * s + index.reshape(b, q, heads, -1)) * heads + head
+  out = _gather_weighted(value.reshape(b * s * heads, dh), rows, tap_weight.reshape(b, q, heads, -1))
+  return out.reshape(b, q, heads * dh)
