@@ -85,6 +85,8 @@ def get_config() -> ml_collections.ConfigDict:
   head.pada.stage2 = True
   head.pada.stage3 = True
   head.fusion = 'channel_dw'  # 'none'|'add'|'scalar'|'channel'|'channel_dw'|'unet'
+  head.grid_size = data.get_ref('grid_size')  # finest grid, linked to data (decoder scales derive from it)
+  head.pc_range = data.get_ref('pc_range')
 
   train = config.train = ml_collections.ConfigDict()
   train.steps = EPOCHS * (TRAIN_SAMPLES // EFFECTIVE_BATCH)  # optimizer steps (15620)
