@@ -1,0 +1,93 @@
+"""XLA-counted FLOPs of the S1 -> S2 transition at paper size, for every fusion variant.
+
+h_prev [1,100,100,8,256] (S1 output) and h_curr [1,200,200,16,64] (S2 after its blocks) -> fused [1,200,200,16,64].
+FLOPs = compiled cost analysis on CPU (2 per multiply-add, elementwise ops counted too); parameters and inputs
+are abstract, nothing is run. Also prints a per-op breakdown of 'channel_dw', the patch split that produces
+the S2 queries (not part of the fusion), and the SurroundOcc counts of fixtures/occ/decoder_flops.json.
+
+  python bench/fusion_flops.py
+"""
+
+import json
+import os
+import pathlib
+import platform
+import resource
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from vggt_occ_jax.models.occ import blocks
+from vggt_occ_jax.models.occ.fusion import VARIANTS, Fusion
+
+COARSE = (1, 100, 100, 8, 256)
+FINE = (1, 200, 200, 16, 64)
+FIXTURE = pathlib.Path(__file__).resolve().parents[1].parent / 'shared' / 'fixtures' / 'occ' / 'decoder_flops.json'
+
+
+def flops(fn, *shapes):
+  """Compiled-HLO FLOPs of fn on float32 abstract inputs."""
+  args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
+  cost = jax.jit(fn).lower(*args).compile().cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  return float(cost.get('flops', 0.0))
+
+
+def module_flops(make, *shapes):
+  """FLOPs of an nnx module built abstractly (eval_shape) and applied to inputs of the given shapes."""
+  module = nnx.eval_shape(lambda: make(nnx.Rngs(0)))
+  graphdef, state = nnx.split(module)
+  abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state)
+
+  def run(st, *xs):
+    out = nnx.merge(graphdef, st)(*xs)
+    return out[0] if isinstance(out, tuple) else out
+
+  args = [jax.ShapeDtypeStruct(s, jnp.float32) for s in shapes]
+  cost = jax.jit(run).lower(abstract, *args).compile().cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  return float(cost.get('flops', 0.0))
+
+
+def main():
+  g = 1e-9
+  variants = {v: module_flops(lambda r, v=v: Fusion(v, 256, 64, rngs=r), COARSE, FINE) * g for v in VARIANTS}
+  lin = lambda i, o: (lambda r: nnx.Linear(i, o, rngs=r))
+  breakdown = dict(
+      proj_linear_256to64_at_S1=module_flops(lin(256, 64), COARSE),
+      gate_mlp_256_64_64_at_S1=module_flops(
+          lambda r: nnx.Sequential(nnx.Linear(256, 64, rngs=r), jax.nn.silu, nnx.Linear(64, 64, rngs=r)), COARSE),
+      sigmoid_at_S1=flops(jax.nn.sigmoid, COARSE[:-1] + (64,)),
+      trilinear_up2x_64ch_once=flops(blocks.upsample2x, COARSE[:-1] + (64,)),
+      mix_g_coarse_curr_at_S2=flops(lambda g_, c, h: h + g_ * (c - h), FINE, FINE, FINE),
+      dwconv3_64_at_S2=module_flops(lambda r: blocks.dwconv3d(64, dtype=jnp.float32, rngs=r), FINE),
+      layernorm_64_at_S2=module_flops(lambda r: nnx.LayerNorm(64, rngs=r), FINE),
+  )
+  breakdown = {k: v * g for k, v in breakdown.items()}
+  patch_split = module_flops(lambda r: blocks.PatchSplit(256, 64, rngs=r), COARSE) * g
+  ref = json.loads(FIXTURE.read_text()) if FIXTURE.exists() else {}
+  ref_g = {k: v['gflops'] for k, v in ref.items() if isinstance(v, dict)}
+  surroundocc_transition = ref_g.get('surroundocc_deblock5_deconv2_64to64_100to200', 0) + ref_g.get(
+      'surroundocc_deblock6_conv3_64to32_at200x200x16', 0)
+  paper_unet = ref_g.get('paper_deconv2_256to64_100to200', 0) + ref_g.get('paper_conv3_64to64_at200x200x16', 0)
+  print(json.dumps(dict(
+      bench='fusion_flops', unit='GFLOPs (XLA compiled cost analysis, 2 per MAC)',
+      shapes=dict(h_prev=COARSE, h_curr=FINE),
+      variants=variants,
+      channel_dw_breakdown=breakdown,
+      patch_split_S1_to_S2_not_in_fusion=patch_split,
+      paper=dict(unet=73.4, none=0.0, add='negl.', scalar=2.68, channel=6.02, channel_dw=8.2),
+      reference_torch_counts=dict(
+          paper_literal_unet_convT256to64_plus_conv3_64to64=paper_unet,
+          surroundocc_deblock5_plus_6=surroundocc_transition,
+          linear_256to64_at_S1=ref_g.get('linear_256to64_at100x100x8'),
+          dwconv3_64_at_S2=ref_g.get('dwconv3_64_at200x200x16')),
+      reduction_unet_over_channel_dw=variants['unet'] / variants['channel_dw'],
+      machine=dict(processor=platform.processor(), cpu_count=os.cpu_count(), loadavg=os.getloadavg()),
+      jax=jax.__version__, peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+  ), indent=1))
+
+
+if __name__ == '__main__':
+  main()

@@ -1,0 +1,113 @@
+"""Building blocks of the density-aware decoder. Volumes are channel-last [B, X, Y, Z, C].
+
+- ``ConvBlock3d``: ConvNeXt-style depthwise-separable 3D block, x + MLP(LN(DWConv3d_k3(x))).
+- ``CrossBlock``: PA-DA cross-attention (residual inside) -> LN -> FFN (residual) -> LN, SurroundOcc's
+  ('cross_attn', 'norm', 'ffn', 'norm') order, on voxel queries flattened in C order of (x, y, z).
+- ``PatchSplit``: Linear(C, 8 C') then depth-to-space 2x2x2 (child (dx, dy, dz) takes channel slice
+  ``[(4 dx + 2 dy + dz) C', ...)``) and LayerNorm: the inverse of a 3D patch merging; every child gets its
+  own projection of the parent feature, so the finer queries keep their position inside the parent.
+- ``upsample2x``: trilinear x2 with half-pixel centres and edge clamping (torch ``F.interpolate(
+  mode='trilinear', scale_factor=2, align_corners=False)``), as two fixed taps per axis (0.75 / 0.25).
+"""
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+
+def dwconv3d(dim: int, *, dtype, rngs: nnx.Rngs) -> nnx.Conv:
+  """Depthwise 3x3x3 convolution (groups = channels), zero 'SAME' padding, with bias."""
+  return nnx.Conv(dim, dim, kernel_size=(3, 3, 3), padding='SAME', feature_group_count=dim, dtype=dtype,
+                  rngs=rngs)
+
+
+class ConvBlock3d(nnx.Module):
+  """x + W2 GELU(W1 LN(DWConv3d(x))) on [B,X,Y,Z,C]."""
+
+  def __init__(self, dim: int, *, mlp_ratio: float = 4.0, dtype=jnp.float32, rngs: nnx.Rngs):
+    hidden = int(dim * mlp_ratio)
+    self.dw = dwconv3d(dim, dtype=dtype, rngs=rngs)
+    self.norm = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
+    self.fc1 = nnx.Linear(dim, hidden, dtype=dtype, rngs=rngs)
+    self.fc2 = nnx.Linear(hidden, dim, dtype=dtype, rngs=rngs)
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    return x + self.fc2(jax.nn.gelu(self.fc1(self.norm(self.dw(x)))))
+
+
+class FFN(nnx.Module):
+  """x + W2 GELU(W1 x) on [..., C]."""
+
+  def __init__(self, dim: int, *, ratio: float = 4.0, dtype=jnp.float32, rngs: nnx.Rngs):
+    self.fc1 = nnx.Linear(dim, int(dim * ratio), dtype=dtype, rngs=rngs)
+    self.fc2 = nnx.Linear(int(dim * ratio), dim, dtype=dtype, rngs=rngs)
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    return x + self.fc2(jax.nn.gelu(self.fc1(x)))
+
+
+class CrossBlock(nnx.Module):
+  """PA-DA cross-attention + norm + FFN + norm on a voxel volume.
+
+  ``__call__(x [B,X,Y,Z,C], ref_points [B,X*Y*Z,3] metric LiDAR frame, features: L x [B,N,h,w,C],
+  camera with batch dims [B,N]) -> [B,X,Y,Z,C]``.
+  """
+
+  def __init__(self, dim: int, *, num_levels: int, pada_cfg, ffn_ratio: float = 4.0, dtype=jnp.float32,
+               rngs: nnx.Rngs):
+    from vggt_occ_jax.models.occ.pada import PADA  # helper B's module
+    self.attn = PADA(dim, num_heads=pada_cfg.get('num_heads', 4), num_levels=num_levels,
+                     num_points=pada_cfg.get('num_points', 4), stage1=pada_cfg.get('stage1', True),
+                     stage2=pada_cfg.get('stage2', True), stage3=pada_cfg.get('stage3', True), dtype=dtype,
+                     rngs=rngs)
+    self.norm1 = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
+    self.ffn = FFN(dim, ratio=ffn_ratio, dtype=dtype, rngs=rngs)
+    self.norm2 = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
+
+  def __call__(self, x, ref_points, features: Sequence[jax.Array], camera):
+    shape = x.shape
+    q = x.reshape(shape[0], -1, shape[-1])
+    q = self.norm1(self.attn(q, ref_points, features, camera))
+    return self.norm2(self.ffn(q)).reshape(shape)
+
+
+def depth_to_space(x: jax.Array, out_dim: int) -> jax.Array:
+  """[B,X,Y,Z,8*C'] -> [B,2X,2Y,2Z,C'], channel block 4*dx + 2*dy + dz -> child (dx, dy, dz)."""
+  b, nx, ny, nz, _ = x.shape
+  x = x.reshape(b, nx, ny, nz, 2, 2, 2, out_dim).transpose(0, 1, 4, 2, 5, 3, 6, 7)
+  return x.reshape(b, 2 * nx, 2 * ny, 2 * nz, out_dim)
+
+
+class PatchSplit(nnx.Module):
+  """[B,X,Y,Z,C] -> [B,2X,2Y,2Z,C']: Linear to 8 C', depth-to-space 2x2x2, LayerNorm."""
+
+  def __init__(self, in_dim: int, out_dim: int, *, dtype=jnp.float32, rngs: nnx.Rngs):
+    self.out_dim = out_dim
+    self.proj = nnx.Linear(in_dim, 8 * out_dim, dtype=dtype, rngs=rngs)
+    self.norm = nnx.LayerNorm(out_dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    return self.norm(depth_to_space(self.proj(x), self.out_dim))
+
+
+def _up_axis(x: jax.Array, axis: int) -> jax.Array:
+  """Linear x2 along one axis, align_corners=False: out[2i] = .75 x[i] + .25 x[i-1], out[2i+1] = .75 x[i] +
+  .25 x[i+1], indices clamped at the edges."""
+  n = x.shape[axis]
+  prev = jnp.concatenate([jax.lax.slice_in_dim(x, 0, 1, axis=axis), jax.lax.slice_in_dim(x, 0, n - 1, axis=axis)],
+                         axis)
+  nxt = jnp.concatenate([jax.lax.slice_in_dim(x, 1, n, axis=axis), jax.lax.slice_in_dim(x, n - 1, n, axis=axis)],
+                        axis)
+  even = 0.75 * x + 0.25 * prev
+  odd = 0.75 * x + 0.25 * nxt
+  out = jnp.stack([even, odd], axis + 1)
+  return out.reshape(x.shape[:axis] + (2 * n,) + x.shape[axis + 1:])
+
+
+def upsample2x(x: jax.Array) -> jax.Array:
+  """Trilinear x2 of [B,X,Y,Z,C] -> [B,2X,2Y,2Z,C] (align_corners=False)."""
+  for axis in (1, 2, 3):
+    x = _up_axis(x, axis)
+  return x

@@ -1,0 +1,118 @@
+"""The density-aware coarse-to-fine occupancy decoder (paper Section 3.3, Table 6).
+
+Scale s (0 = coarsest) has grid ``grid_size / 2**(n-1-s)`` and width ``dims[s]``. S0 starts from a learnable
+embedding; scale s > 0 starts from ``PatchSplit(h_{s-1})``, runs its blocks ('cross' = PA-DA block, 'conv' =
+ConvNeXt 3D block) and is fused with h_{s-1} (``fusion.Fusion``); every scale predicts 17 classes through
+LayerNorm + Linear. Only scales with a 'cross' block read the image features.
+
+Config (``model.head``): dims, blocks, pada (num_heads, num_points, stage1..3), fusion, grid_size (finest,
+X Y Z), pc_range, and optional conv_mlp_ratio (4), ffn_ratio (4), gate_hidden (64), remat (False).
+"""
+
+from collections.abc import Sequence
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from vggt_occ_jax.geometry.voxels import voxel_centers
+from vggt_occ_jax.models.occ.blocks import ConvBlock3d, CrossBlock, PatchSplit
+from vggt_occ_jax.models.occ.fusion import Fusion
+
+PAPER_GRID = (200, 200, 16)
+PAPER_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
+
+
+def scale_grids(grid_size: Sequence[int], num_scales: int) -> list[tuple[int, int, int]]:
+  """Finest grid -> per-scale grids, coarse to fine (each halves the previous)."""
+  f = 2 ** (num_scales - 1)
+  if any(n % f for n in grid_size):
+    raise ValueError(f'grid {tuple(grid_size)} not divisible by {f} for {num_scales} scales')
+  return [tuple(n // 2 ** (num_scales - 1 - s) for n in grid_size) for s in range(num_scales)]
+
+
+class Head(nnx.Module):
+  """LayerNorm + Linear(C, num_classes), logits in float32."""
+
+  def __init__(self, dim: int, num_classes: int, *, dtype, rngs: nnx.Rngs):
+    self.norm = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
+    self.fc = nnx.Linear(dim, num_classes, dtype=dtype, rngs=rngs)
+
+  def __call__(self, x):
+    return self.fc(self.norm(x)).astype(jnp.float32)
+
+
+class OccDecoder(nnx.Module):
+  """``__call__(features: L x [B,N,h,w,F], camera [B,N]) -> dict(logits=[B,X_s,Y_s,Z_s,C] per scale, gates)``.
+
+  ``gates`` lists the coarse-resolution fusion gates ([B,X_{s-1},Y_{s-1},Z_{s-1},1|C_s]) of the gated variants
+  (empty for 'none' / 'add' / 'unet').
+  """
+
+  def __init__(self, head_cfg, *, feat_dim: int, num_levels: int, num_classes: int = 17, dtype=jnp.float32,
+               rngs: nnx.Rngs):
+    dims, blocks = tuple(head_cfg.dims), tuple(tuple(b) for b in head_cfg.blocks)
+    if len(dims) != len(blocks):
+      raise ValueError(f'{len(dims)} dims but {len(blocks)} block lists')
+    self.grids = scale_grids(head_cfg.get('grid_size', PAPER_GRID), len(dims))
+    self.pc_range = tuple(float(v) for v in head_cfg.get('pc_range', PAPER_RANGE))
+    self.remat = bool(head_cfg.get('remat', False))
+    self.dtype = dtype
+    self.kinds = blocks
+    pada_cfg = head_cfg.get('pada', {})
+    self.embed = nnx.Param(0.02 * jax.random.normal(rngs.params(), (*self.grids[0], dims[0]), jnp.float32))
+    scales, splits, fusions, feat_proj, heads = [], [], [], [], []
+    for s, (dim, kinds) in enumerate(zip(dims, blocks)):
+      layers = []
+      for kind in kinds:
+        if kind == 'cross':
+          layers.append(CrossBlock(dim, num_levels=num_levels, pada_cfg=pada_cfg,
+                                   ffn_ratio=head_cfg.get('ffn_ratio', 4.0), dtype=dtype, rngs=rngs))
+        elif kind == 'conv':
+          layers.append(ConvBlock3d(dim, mlp_ratio=head_cfg.get('conv_mlp_ratio', 4.0), dtype=dtype, rngs=rngs))
+        else:
+          raise ValueError(f'unknown block {kind!r}')
+      scales.append(nnx.List(layers))
+      needs_proj = 'cross' in kinds and feat_dim != dim
+      feat_proj.append(nnx.Linear(feat_dim, dim, dtype=dtype, rngs=rngs) if needs_proj else None)
+      if s:
+        splits.append(PatchSplit(dims[s - 1], dim, dtype=dtype, rngs=rngs))
+        fusions.append(Fusion(head_cfg.get('fusion', 'channel_dw'), dims[s - 1], dim,
+                              gate_hidden=head_cfg.get('gate_hidden', 64), dtype=dtype, rngs=rngs))
+      heads.append(Head(dim, num_classes, dtype=dtype, rngs=rngs))
+    self.scales, self.splits, self.fusions = nnx.List(scales), nnx.List(splits), nnx.List(fusions)
+    self.feat_proj, self.heads = nnx.List(feat_proj), nnx.List(heads)
+
+  def ref_points(self, s: int, batch: int) -> jax.Array:
+    """[B, X*Y*Z, 3] voxel centres of scale s (metric LiDAR frame), C order of (x, y, z)."""
+    c = voxel_centers(self.grids[s], self.pc_range).reshape(1, -1, 3)
+    return jnp.broadcast_to(c, (batch, c.shape[1], 3))
+
+  def _run_block(self, block, h, *args):
+    if self.remat:
+      return nnx.remat(lambda m, x, *a: m(x, *a))(block, h, *args)
+    return block(h, *args)
+
+  def __call__(self, features: Sequence[jax.Array], camera, *, return_gates: bool = False) -> dict:
+    b = features[0].shape[0]
+    h = jnp.broadcast_to(self.embed[...].astype(self.dtype), (b, *self.embed.shape))
+    logits, gates = [], []
+    for s, kinds in enumerate(self.kinds):
+      prev = h
+      if s:
+        h = self.splits[s - 1](prev)
+      if 'cross' in kinds:
+        proj = self.feat_proj[s]
+        feats = [f.astype(self.dtype) if proj is None else proj(f.astype(self.dtype)) for f in features]
+        ref = self.ref_points(s, b)
+      for kind, block in zip(kinds, self.scales[s]):
+        h = self._run_block(block, h, ref, feats, camera) if kind == 'cross' else self._run_block(block, h)
+      if s:
+        h, gate = self.fusions[s - 1](prev, h)
+        if gate is not None:
+          gates.append(gate.astype(jnp.float32))
+      logits.append(self.heads[s](h))
+    out = dict(logits=logits)
+    if return_gates:
+      out['gates'] = gates
+    return out

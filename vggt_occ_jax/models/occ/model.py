@@ -1,0 +1,79 @@
+"""VGGT-Occ: frozen VGGT encoder -> DPT neck pyramid -> density-aware decoder with PA-DA.
+
+``VGGTOcc(model_cfg, rngs=...)(images [B,S,H,W,3] in [0,1], intrinsics [B,S,3,3], lidar2cam [B,S,4,4])``
+-> dict(logits=[per scale [B,X_s,Y_s,Z_s,17] float32, coarse to fine], gates=[...] with return_gates).
+S = T * num_cameras (6); the encoder sees all T time steps jointly (VGGT's cross-frame attention), but
+only the current time's cameras (the first ``num_cameras`` frames) go through the neck and are sampled.
+With ``model_cfg.encoder.kind == 'dinov2'`` a per-view DINOv2 encoder replaces the aggregator (Table 5).
+``model_cfg.dtype == 'bfloat16'``: bf16 compute, float32 parameters; logits always float32.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from vggt_occ_jax.geometry.cameras import PinholeCamera
+from vggt_occ_jax.models.occ.decoder import OccDecoder
+from vggt_occ_jax.models.vggt.config import AggregatorConfig
+
+DTYPES = dict(float32=jnp.float32, bfloat16=jnp.bfloat16)
+
+
+def aggregator_config(enc_cfg) -> AggregatorConfig:
+  """The AggregatorConfig fields of ``model.encoder`` (other keys: kind, layers, remat, frozen, checkpoint)."""
+  names = {f.name for f in dataclasses.fields(AggregatorConfig)}
+  kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in enc_cfg.items() if k in names}
+  return AggregatorConfig(**kw)
+
+
+def trainable_filter(model_cfg):
+  """nnx filter of the trained parameters: every Param, minus the encoder's when it is frozen."""
+  if model_cfg.encoder.get('frozen', True):
+    return nnx.All(nnx.Param, nnx.Not(nnx.PathContains('encoder')))
+  return nnx.Param
+
+
+class VGGTOcc(nnx.Module):
+
+  def __init__(self, model_cfg, *, rngs: nnx.Rngs):
+    from vggt_occ_jax.models.vggt.dpt import DPTHead  # helper A2's module
+    dtype = DTYPES[model_cfg.get('dtype', 'float32')]
+    enc = model_cfg.encoder
+    agg = aggregator_config(enc)
+    kind = enc.get('kind', 'vggt')
+    if kind == 'vggt':
+      from vggt_occ_jax.models.vggt.aggregator import Aggregator as encoder_cls
+      dim_in = 2 * agg.embed_dim
+    elif kind == 'dinov2':
+      from vggt_occ_jax.models.vggt.dinov2 import DinoEncoder as encoder_cls
+      dim_in = agg.dino_embed_dim
+    else:
+      raise ValueError(f'encoder.kind {kind!r} not in (vggt, dinov2)')
+    self.encoder = encoder_cls(agg, dtype=dtype, remat=enc.get('remat', False), rngs=rngs)
+    self.layers = tuple(enc.layers)
+    self.frozen = bool(enc.get('frozen', True))
+    self.num_cameras = int(model_cfg.get('num_cameras', 6))
+    neck = model_cfg.neck
+    self.neck = DPTHead(dim_in, features=neck.features, out_channels=tuple(neck.out_channels),
+                        intermediate_layer_idx=self.layers, dtype=dtype, rngs=rngs)
+    self.decoder = OccDecoder(model_cfg.head, feat_dim=neck.features, num_levels=4,
+                              num_classes=model_cfg.get('num_classes', 17), dtype=dtype, rngs=rngs)
+
+  def features(self, images: jax.Array) -> list[jax.Array]:
+    """images [B,S,H,W,3] -> neck pyramid of the current time's cameras, 4 x [B,N,h_l,w_l,F], coarse to fine."""
+    tokens, patch_start_idx = self.encoder(images, layers=self.layers)
+    tokens = [t[:, :self.num_cameras] for t in tokens]
+    if self.frozen:
+      tokens = [jax.lax.stop_gradient(t) for t in tokens]
+    return self.neck.pyramid(tokens, images.shape[2:4], patch_start_idx)
+
+  def __call__(self, images, intrinsics, lidar2cam, *, return_gates: bool = False) -> dict:
+    n = self.num_cameras
+    if images.shape[1] % n:
+      raise ValueError(f'{images.shape[1]} frames is not a multiple of {n} cameras')
+    feats = self.features(images)
+    camera = PinholeCamera(intrinsics[:, :n].astype(jnp.float32), lidar2cam[:, :n].astype(jnp.float32),
+                           image_hw=tuple(images.shape[2:4]))
+    return self.decoder(feats, camera, return_gates=return_gates)
