@@ -75,20 +75,20 @@ class Aggregator(nnx.Module):
 
     k = cfg.aa_block_size
     keep = resolve_layers(layers, cfg.depth)
-    apply_f, params_f = layers_lib.unstack(self.frame_blocks, k, self.remat)
-    apply_g, params_g = layers_lib.unstack(self.global_blocks, k, self.remat)
+    apply_f, params_f = layers_lib.unstack(self.frame_blocks, self.remat)
+    apply_g, params_g = layers_lib.unstack(self.global_blocks, self.remat)
     apply = {"frame": apply_f, "global": apply_g}
+    params = {"frame": params_f, "global": params_g}
     buf, slot = layers_lib.keep_buffer(cfg.depth, keep, jax.ShapeDtypeStruct((b, s, n_tok, 2 * c), x.dtype))
 
-    def body(carry, xs):
+    def body(carry, j):
       x, buf = carry
-      j, group_params = xs
       outs = {}
       for kind in cfg.aa_order:
         x = x.reshape(shape[kind])
         outs[kind] = []
         for i in range(k):
-          x = apply[kind](jax.tree.map(lambda a: a[i], group_params[kind]), x, rope[kind])
+          x = apply[kind](layers_lib.row(params[kind], j * k + i), x, rope[kind])
           outs[kind].append(x.reshape(b, s, n_tok, c))
       for i in range(k):
         layer = jnp.concatenate([outs["frame"][i], outs["global"][i]], axis=-1)
@@ -96,6 +96,5 @@ class Aggregator(nnx.Module):
       return (x.reshape(shape["frame"]), buf), None
 
     groups = max(keep) // k + 1 if keep else 0  # later groups feed no requested layer
-    xs = jax.tree.map(lambda a: a[:groups], (jnp.arange(cfg.depth // k), {"frame": params_f, "global": params_g}))
-    (_, buf), _ = jax.lax.scan(body, (x, buf), xs)
+    (_, buf), _ = jax.lax.scan(body, (x, buf), jnp.arange(groups))
     return [buf[i] for i in range(len(keep))], cfg.patch_start_idx

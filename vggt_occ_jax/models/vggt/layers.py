@@ -103,16 +103,23 @@ def stacked(n: int, make: Callable[[nnx.Rngs], nnx.Module], rngs: nnx.Rngs) -> n
   return create(rngs)
 
 
-def unstack(blocks: nnx.Module, group: int, remat: bool):
-  """Splits a stacked chain for `lax.scan`: (apply(p, h, rope) -> h, params [depth // group, group, ...])."""
+def unstack(blocks: nnx.Module, remat: bool):
+  """Splits a stacked chain for `lax.scan`: (apply(p, h, rope) -> h, params [depth, ...]).
+
+  Scan bodies take block i's params with `row(params, i)` (dynamic index into the closed-over stack):
+  passing the stack as scan `xs` after a reshape would make XLA copy every weight.
+  """
   graphdef, params = nnx.split(blocks)
-  depth = jax.tree.leaves(params)[0].shape[0]
-  params = jax.tree.map(lambda a: a.reshape(depth // group, group, *a.shape[1:]), params)
 
   def apply(p, h, rope):
     return nnx.merge(graphdef, p)(h, rope)
 
   return (jax.checkpoint(apply, prevent_cse=False) if remat else apply), params
+
+
+def row(params, i):
+  """Block i's params from a stacked tree (i may be traced)."""
+  return jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False), params)
 
 
 def keep_buffer(depth: int, keep: Sequence[int], like: jax.ShapeDtypeStruct):
@@ -133,15 +140,14 @@ def run_stacked(blocks: nnx.Module, x: jax.Array, *, keep: Sequence[int] = (), r
   Returns (x, kept) with kept [len(keep), *x.shape] the outputs of the blocks whose (static) indices are in
   `keep`, in that order.
   """
-  apply, params = unstack(blocks, 1, remat)
+  apply, params = unstack(blocks, remat)
   depth = jax.tree.leaves(params)[0].shape[0]
   buf, slot = keep_buffer(depth, keep, x)
 
-  def body(carry, xs):
+  def body(carry, j):
     h, buf = carry
-    j, p = xs
-    h = apply(jax.tree.map(lambda a: a[0], p), h, rope)
+    h = apply(row(params, j), h, rope)
     return (h, jax.lax.dynamic_update_index_in_dim(buf, h, slot[j], 0)), None
 
-  (x, buf), _ = jax.lax.scan(body, (x, buf), (jnp.arange(depth), params))
+  (x, buf), _ = jax.lax.scan(body, (x, buf), jnp.arange(depth))
   return x, buf[: len(keep)]
