@@ -1,0 +1,94 @@
+"""Decoder building blocks: trilinear x2, patch split, fusion variants, conv-only decoder, dtypes."""
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+import torch
+from flax import nnx
+
+from vggt_occ_jax.models.occ import blocks
+from vggt_occ_jax.models.occ.decoder import OccDecoder, scale_grids
+from vggt_occ_jax.models.occ.fusion import VARIANTS, Fusion
+
+
+def test_upsample2x_matches_torch_trilinear():
+  x = np.random.default_rng(0).normal(size=(2, 3, 4, 5, 6)).astype(np.float32)
+  ref = torch.nn.functional.interpolate(torch.from_numpy(np.moveaxis(x, -1, 1)), scale_factor=2, mode='trilinear',
+                                        align_corners=False).numpy()
+  # Same weights (0.75 / 0.25), float32 rounding only.
+  np.testing.assert_allclose(np.asarray(blocks.upsample2x(jnp.asarray(x))), np.moveaxis(ref, 1, -1), atol=1e-6)
+
+
+def test_depth_to_space_child_order():
+  x = jnp.arange(8 * 3, dtype=jnp.float32).reshape(1, 1, 1, 1, 24)
+  y = blocks.depth_to_space(x, 3)
+  assert y.shape == (1, 2, 2, 2, 3)
+  for dx in range(2):
+    for dy in range(2):
+      for dz in range(2):
+        k = 4 * dx + 2 * dy + dz
+        np.testing.assert_array_equal(np.asarray(y[0, dx, dy, dz]), np.arange(3 * k, 3 * k + 3))
+
+
+@pytest.fixture(scope='module')
+def fusion_inputs():
+  rng = np.random.default_rng(1)
+  return (jnp.asarray(rng.normal(size=(2, 3, 2, 2, 8)), jnp.float32),
+          jnp.asarray(rng.normal(size=(2, 6, 4, 4, 4)), jnp.float32))
+
+
+@pytest.mark.parametrize('variant', VARIANTS)
+def test_fusion_variants(variant, fusion_inputs):
+  prev, curr = fusion_inputs
+  f = Fusion(variant, 8, 4, rngs=nnx.Rngs(0))
+  h, gate = f(prev, curr)
+  assert h.shape == curr.shape and np.isfinite(np.asarray(h)).all()
+  if variant == 'none':
+    np.testing.assert_array_equal(np.asarray(h), np.asarray(curr))
+  if variant in ('scalar', 'channel', 'channel_dw'):
+    assert gate.shape == prev.shape[:-1] + ((1,) if variant == 'scalar' else (4,))
+    assert (np.asarray(gate) > 0).all() and (np.asarray(gate) < 1).all()
+  else:
+    assert gate is None
+  if variant == 'channel':
+    # h = g * Up(Proj(prev)) + (1 - g) * curr with g = Up(gate)
+    g = blocks.upsample2x(gate)
+    expect = g * blocks.upsample2x(f.proj(prev)) + (1 - g) * curr
+    np.testing.assert_allclose(np.asarray(h), np.asarray(expect), atol=1e-5)
+
+
+def _conv_only_cfg(fusion='channel_dw'):
+  return ml_collections.ConfigDict(dict(
+      dims=(8, 4), blocks=(('conv',), ('conv',)), fusion=fusion, grid_size=(4, 4, 2),
+      pc_range=(-50, -50, -5, 50, 50, 3), conv_mlp_ratio=2.0))
+
+
+def test_scale_grids():
+  assert scale_grids((200, 200, 16), 3) == [(50, 50, 4), (100, 100, 8), (200, 200, 16)]
+  with pytest.raises(ValueError):
+    scale_grids((6, 6, 2), 3)
+
+
+def test_conv_only_decoder_shapes_grads():
+  dec = OccDecoder(_conv_only_cfg(), feat_dim=4, num_levels=1, rngs=nnx.Rngs(0))
+  feats = [jnp.zeros((1, 6, 2, 3, 4))]
+
+  def loss(m):
+    out = m(feats, None, return_gates=True)
+    return sum(jnp.mean(l ** 2) for l in out['logits']), out
+
+  (_, out), grads = nnx.jit(nnx.value_and_grad(loss, has_aux=True))(dec)
+  assert [l.shape for l in out['logits']] == [(1, 2, 2, 1, 17), (1, 4, 4, 2, 17)]
+  assert [g.shape for g in out['gates']] == [(1, 2, 2, 1, 4)]
+  leaves = jax.tree.leaves(grads)
+  assert leaves and all(np.isfinite(np.asarray(g)).all() for g in leaves)
+  assert float(jnp.abs(grads['embed'][...]).sum()) > 0
+
+
+def test_bf16_compute_fp32_params():
+  dec = OccDecoder(_conv_only_cfg('unet'), feat_dim=4, num_levels=1, dtype=jnp.bfloat16, rngs=nnx.Rngs(0))
+  assert all(p.dtype == jnp.float32 for p in jax.tree.leaves(nnx.state(dec, nnx.Param)))
+  out = nnx.jit(lambda m: m([jnp.zeros((1, 6, 2, 3, 4))], None))(dec)
+  assert all(l.dtype == jnp.float32 and np.isfinite(np.asarray(l)).all() for l in out['logits'])
