@@ -108,3 +108,19 @@ def test_bf16_close_to_fp32():
   assert b.dtype == jnp.bfloat16
   # bf16 activations through ~12 convs: a few 2^-8 relative steps; compare against the level's scale.
   assert float(jnp.max(jnp.abs(b.astype(jnp.float32) - a))) < 5e-2 * float(jnp.max(jnp.abs(a)))
+
+
+def test_full_vggt_dpt_keys_map_abstractly():
+  """Every point/depth/track DPT key of VGGT-1B maps strictly at full size; param counts equal the reference."""
+  from conftest import fixtures_dir
+  from weights_convert import core, dpt_keys, keymap
+
+  full = json.loads((fixtures_dir() / "vggt" / "full_vggt_keys.json").read_text())
+  counts = {"point_head": 32_654_628, "depth_head": 32_654_562, "track_head.feature_extractor": 22_834_048}
+  for prefix in dpt_keys.VGGT_PREFIXES:
+    name = prefix[:-1]
+    head = nnx.eval_shape(lambda: dpt.DPTHead(2048, **core.HEADS[name], rngs=nnx.Rngs(0)))
+    shapes = core.param_shapes(head)
+    keys = {k["key"]: k["shape"] for k in full["keys"] if k["key"].startswith(prefix)}
+    keymap.apply_rules(keys, dpt_keys.dpt_rules(prefix), shapes, shapes_only=True)
+    assert sum(int(np.prod(s)) for s in shapes.values()) == counts[name]
