@@ -193,13 +193,14 @@ def restore_component(directory, name: str, shapes: Mapping[keymap.Path, Sequenc
 
 # --- public entry points ---------------------------------------------------------------------------------------
 
-def load_aggregator(checkpoint, config=None, *, dtype=jnp.float32, remat: bool = False, seed: int = 0) -> Aggregator:
+def load_aggregator(checkpoint, config=None, *, dtype=jnp.float32, remat: bool = False) -> Aggregator:
   """A ready Aggregator from a converted DIR, a .safetensors or a .pt (config: AggregatorConfig, json path,
   or None = the DIR's config.json / inferred from tensor shapes)."""
   if is_converted(checkpoint) and config is None:
     config = AggregatorConfig.from_dict(json.loads((pathlib.Path(checkpoint) / CONFIG_FILE).read_text())[AGGREGATOR])
   config = _resolve_config(config, lambda: io.read_shapes(checkpoint))
-  model = Aggregator(config, dtype=dtype, remat=remat, rngs=nnx.Rngs(seed))
+  # Abstract construction (no random init): the strict load fills every param.
+  model = nnx.eval_shape(lambda: Aggregator(config, dtype=dtype, remat=remat, rngs=nnx.Rngs(0)))
   return load_into(model, checkpoint, prefix=AGGREGATOR + ".")
 
 

@@ -23,7 +23,7 @@ def rope_tables(positions: jax.Array, head_dim: int, base: float) -> tuple[jax.A
   """cos, sin tables [..., N, head_dim] float32 for positions [..., N, 2] (y, x)."""
   d = head_dim // 2
   inv_freq = 1.0 / (base ** (jnp.arange(0, d, 2, dtype=jnp.float32) / d))  # [d/2]
-  pos = jnp.asarray(positions, jnp.float32)
+  pos = jnp.asarray(positions, inv_freq.dtype)
   ang_y = pos[..., 0:1] * inv_freq
   ang_x = pos[..., 1:2] * inv_freq
   angles = jnp.concatenate([ang_y, ang_y, ang_x, ang_x], axis=-1)  # [..., N, head_dim]
@@ -36,9 +36,9 @@ def _rotate_half(t: jax.Array) -> jax.Array:
 
 
 def apply_rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
-  """Rotates x [B, N, heads, hd] with tables [N, hd] (or broadcastable [B, N, hd]); float32 math, x's dtype out."""
-  cos, sin = cos[..., None, :], sin[..., None, :]
-  t = x.astype(jnp.float32)
+  """Rotates x [B, N, heads, hd] with tables [N, hd] (or [B, N, hd]); math in >= float32, x's dtype out."""
+  t = x.astype(jnp.promote_types(x.dtype, jnp.float32))
+  cos, sin = cos[..., None, :].astype(t.dtype), sin[..., None, :].astype(t.dtype)
   y, xx = jnp.split(t, 2, axis=-1)
   rot = jnp.concatenate([_rotate_half(y), _rotate_half(xx)], axis=-1)
   return (t * cos + rot * sin).astype(x.dtype)
