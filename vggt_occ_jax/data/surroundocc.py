@@ -1,0 +1,252 @@
+"""Reader of the SurroundOcc-nuScenes layout: info .pkl, six camera images, sparse occupancy GT .npy.
+
+Reference: shared/reference/surroundocc_reference.md section 1. A sample is a dict of numpy arrays:
+  images     uint8   [S,H,W,3]  RGB at the model input size (H, W); S = T*6, current time's six cameras first
+  intrinsics float32 [S,3,3]    K for (H, W)
+  lidar2cam  float32 [S,4,4]    current LiDAR frame -> camera (column vectors)
+  occ        uint8   [X,Y,Z]    0 free, 1..16 classes, 255 ignore (noise); only with labels on
+  index      int32   []         index of the sample in the (timestamp-sorted) info list
+Every defect of the input raises `SampleError` naming the sample and the file; with `skip_bad=True` the
+source logs it, counts it and returns None instead (the pipeline filters those out).
+"""
+
+import logging
+import os
+import pickle
+
+import cv2
+import numpy as np
+
+from vggt_occ_jax.data import rig
+
+CAM_NAMES = rig.CAM_NAMES
+NUM_CLASSES = 17  # 0 free + 16 SurroundOcc classes
+IGNORE = 255
+
+log = logging.getLogger(__name__)
+
+
+class SampleError(ValueError):
+  """A sample that cannot be read correctly; the message names the sample and the file."""
+
+  def __init__(self, index, token, path, reason):
+    super().__init__(f'sample {index} (token {token!r}): {path}: {reason}')
+    self.index, self.token, self.path, self.reason = index, token, path, reason
+
+
+def resolve(root, path) -> str:
+  """A path from an info file: absolute as is, else under `root`, else relative to the cwd if it exists there."""
+  if os.path.isabs(path):
+    return path
+  under_root = os.path.join(root, path)
+  if os.path.exists(under_root) or not os.path.exists(path):
+    return under_root
+  return path
+
+
+def load_infos(path) -> list:
+  """The info list of a SurroundOcc .pkl, sorted by timestamp as mmdet3d's NuScenesDataset does."""
+  with open(path, 'rb') as f:
+    data = pickle.load(f)
+  infos = data['infos'] if isinstance(data, dict) else data
+  return sorted(infos, key=lambda e: e['timestamp'])
+
+
+def sparse_to_dense(sparse, grid_size) -> np.ndarray:
+  """[N,4] (x, y, z, label 0..16) -> uint8 [X,Y,Z]: unlisted 0 (free), label 0 (noise) -> 255.
+
+  Raises ValueError (with the reason) on a malformed array: wrong shape, non-integer values, indices outside
+  the grid, labels outside 0..16.
+  """
+  sparse = np.asarray(sparse)
+  if sparse.ndim != 2 or sparse.shape[1] != 4:
+    raise ValueError(f'expected an [N,4] array, got shape {sparse.shape}')
+  if not (np.issubdtype(sparse.dtype, np.integer) or np.issubdtype(sparse.dtype, np.floating)):
+    raise ValueError(f'expected integer values, got dtype {sparse.dtype}')
+  if np.issubdtype(sparse.dtype, np.floating) and not (np.all(np.isfinite(sparse)) and
+                                                       np.all(sparse == np.round(sparse))):
+    raise ValueError('non-integer or non-finite values')
+  sparse = sparse.astype(np.int64)
+  idx, label = sparse[:, :3], sparse[:, 3]
+  bad = np.any((idx < 0) | (idx >= np.asarray(grid_size)), axis=1)
+  if bad.any():
+    raise ValueError(f'{bad.sum()} voxel indices outside the grid {tuple(grid_size)}, e.g. {idx[bad][0].tolist()}')
+  bad = (label < 0) | (label >= NUM_CLASSES)
+  if bad.any():
+    raise ValueError(f'{bad.sum()} labels outside 0..16, e.g. {int(label[bad][0])}')
+  dense = np.zeros(grid_size, np.uint8)
+  dense[idx[:, 0], idx[:, 1], idx[:, 2]] = np.where(label == 0, IGNORE, label).astype(np.uint8)
+  return dense
+
+
+def dense_to_sparse(dense) -> np.ndarray:
+  """uint8 [X,Y,Z] -> int64 [N,4] rows in C order of (x, y, z); 255 -> label 0 (noise)."""
+  idx = np.argwhere(dense > 0)
+  label = dense[tuple(idx.T)].astype(np.int64)
+  return np.concatenate([idx, np.where(label == IGNORE, 0, label)[:, None]], axis=1).astype(np.int64)
+
+
+def lidar2cam_current(cam) -> np.ndarray:
+  """[4,4] from the info's sensor2lidar_* exactly as SurroundOcc's get_data_info (reference 1.2)."""
+  r_l2c = np.linalg.inv(np.asarray(cam['sensor2lidar_rotation'], np.float64))
+  out = np.eye(4)
+  out[:3, :3] = r_l2c
+  out[:3, 3] = -r_l2c @ np.asarray(cam['sensor2lidar_translation'], np.float64)
+  return out
+
+
+def lidar2global(info) -> np.ndarray:
+  """[4,4] LiDAR -> global with the ego pose at the LiDAR timestamp."""
+  return (rig.pose(info['ego2global_rotation'], info['ego2global_translation']) @
+          rig.pose(info['lidar2ego_rotation'], info['lidar2ego_translation']))
+
+
+def lidar2cam_across(info, cam) -> np.ndarray:
+  """[4,4] from `info`'s LiDAR frame to camera `cam` of another keyframe, through global with both ego poses."""
+  cam2global = (rig.pose(cam['ego2global_rotation'], cam['ego2global_translation']) @
+                rig.pose(cam['sensor2ego_rotation'], cam['sensor2ego_translation']))
+  return np.linalg.inv(cam2global) @ lidar2global(info)
+
+
+def check_calibration(k, lidar2cam):
+  """The reason a camera's calibration is unusable, or None."""
+  if not (np.all(np.isfinite(k)) and np.all(np.isfinite(lidar2cam))):
+    return 'non-finite calibration'
+  if abs(np.linalg.det(k)) < 1e-6 or k[0, 0] <= 0 or k[1, 1] <= 0 or np.any(k[2] != (0, 0, 1)):
+    return f'singular or malformed intrinsics {k.tolist()}'
+  r = lidar2cam[:3, :3]
+  if np.abs(r @ r.T - np.eye(3)).max() > 1e-4 or abs(np.linalg.det(r) - 1) > 1e-4:
+    return 'extrinsic rotation is not orthonormal (singular or scaled sensor2lidar_rotation)'
+  if np.any(lidar2cam[3] != (0, 0, 0, 1)):
+    return 'malformed extrinsics'
+  return None
+
+
+def read_image(path) -> np.ndarray:
+  """uint8 [H,W,3] RGB; ValueError if missing, unreadable, truncated or not 3-channel."""
+  if not os.path.isfile(path):
+    raise ValueError('missing image file')
+  buf = np.fromfile(path, np.uint8)
+  if buf[:2].tobytes() == b'\xff\xd8' and b'\xff\xd9' not in buf[-64:].tobytes():
+    raise ValueError('truncated JPEG (no end-of-image marker)')
+  img = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED)
+  if img is None:
+    raise ValueError('cannot decode image')
+  if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+    raise ValueError(f'expected an 8-bit 3-channel image, got shape {img.shape} dtype {img.dtype}')
+  return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def resize_to(img, k, image_hw):
+  """Image resized to (H, W) and K scaled to match (continuous pixel coords, u' = u * W / W0)."""
+  h, w = image_hw
+  h0, w0 = img.shape[:2]
+  if (h0, w0) != (h, w):
+    interp = cv2.INTER_AREA if h * w < h0 * w0 else cv2.INTER_LINEAR
+    img = cv2.resize(img, (w, h), interpolation=interp)
+  return img, np.diag([w / w0, h / h0, 1.0]) @ k
+
+
+class SurroundOccSource:
+  """grain RandomAccessDataSource over one info .pkl (see the module docstring for the sample format).
+
+  Args:
+    root: data root; relative paths in the info are resolved with `resolve`.
+    info_path: the info .pkl.
+    image_size: (H, W) model input size.
+    grid_size: (X, Y, Z) of the GT; an .npy index outside it is an error.
+    num_frames: T; frame t > 0 is the t-th previous keyframe (`prev` token), the first of a scene repeats itself.
+    with_labels: read the occupancy GT.
+    occ_root: if set, GT = occ_root/<basename of lidar_path>.npy instead of the info's occ_path.
+    skip_bad: log, count and return None for a bad sample instead of raising.
+  """
+
+  def __init__(self, root, info_path, image_size, grid_size, *, num_frames=1, with_labels=True, occ_root=None,
+               skip_bad=False):
+    self.root, self.info_path = root, info_path
+    self.image_size, self.grid_size = tuple(image_size), tuple(grid_size)
+    self.num_frames, self.with_labels, self.occ_root, self.skip_bad = num_frames, with_labels, occ_root, skip_bad
+    self.infos = load_infos(info_path)
+    self._by_token = {info['token']: i for i, info in enumerate(self.infos)}
+    self.num_skipped = 0
+
+  def __len__(self):
+    return len(self.infos)
+
+  def __repr__(self):
+    return f'SurroundOccSource({self.info_path!r}, {len(self)} samples)'
+
+  def __getitem__(self, index):
+    try:
+      return self.load(int(index))
+    except SampleError as e:
+      if not self.skip_bad:
+        raise
+      self.num_skipped += 1
+      log.warning('skipping bad sample (%d skipped so far in this process): %s', self.num_skipped, e)
+      return None
+
+  def frame_indices(self, index) -> list:
+    """Info indices of the T frames of sample `index`, current first."""
+    out = [index]
+    for _ in range(self.num_frames - 1):
+      prev = self.infos[out[-1]].get('prev', '')
+      out.append(self._by_token.get(prev, out[-1]) if prev else out[-1])
+    return out
+
+  def load(self, index) -> dict:
+    info = self.infos[index]
+    token = info.get('token', '?')
+
+    def fail(path, reason):
+      raise SampleError(index, token, path, reason)
+
+    images, ks, l2cs = [], [], []
+    for t, fi in enumerate(self.frame_indices(index)):
+      cams = self.infos[fi].get('cams', {})
+      if tuple(cams) != CAM_NAMES:
+        fail(self.info_path, f'expected cameras {list(CAM_NAMES)}, frame {t} has {list(cams)}')
+      for name in CAM_NAMES:
+        cam = cams[name]
+        path = resolve(self.root, cam['data_path'])
+        try:
+          k = np.asarray(cam['cam_intrinsic'], np.float64)
+          l2c = lidar2cam_current(cam) if t == 0 else lidar2cam_across(info, cam)
+          if k.shape != (3, 3):
+            raise ValueError(f'cam_intrinsic has shape {k.shape}')
+        except (KeyError, ValueError, np.linalg.LinAlgError) as e:
+          fail(self.info_path, f'{name}: bad calibration: {e!r}')
+        reason = check_calibration(k, l2c)
+        if reason:
+          fail(self.info_path, f'{name}: {reason}')
+        try:
+          img = read_image(path)
+        except ValueError as e:
+          fail(path, str(e))
+        img, k = resize_to(img, k, self.image_size)
+        images.append(img)
+        ks.append(k)
+        l2cs.append(l2c)
+    sample = dict(images=np.stack(images), intrinsics=np.stack(ks).astype(np.float32),
+                  lidar2cam=np.stack(l2cs).astype(np.float32), index=np.int32(index))
+    if self.with_labels:
+      sample['occ'] = self.read_labels(index, info, fail)
+    return sample
+
+  def occ_path(self, info) -> str:
+    if self.occ_root:
+      return os.path.join(self.occ_root, os.path.basename(info['lidar_path']) + '.npy')
+    return resolve(self.root, info['occ_path'])
+
+  def read_labels(self, index, info, fail) -> np.ndarray:
+    path = self.occ_path(info)
+    if not os.path.isfile(path):
+      fail(path, 'missing occupancy file')
+    try:
+      sparse = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+      fail(path, f'cannot read .npy: {e}')
+    try:
+      return sparse_to_dense(sparse, self.grid_size)
+    except ValueError as e:
+      fail(path, str(e))

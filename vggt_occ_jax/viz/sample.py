@@ -1,0 +1,59 @@
+"""One dataset sample as a PNG: the six camera images (as the loader gives them) and the BEV of its labels.
+
+  python -m vggt_occ_jax.viz.sample --root data/synthetic_tiny --index 0 --out sample.png
+  python -m vggt_occ_jax.viz.sample --config configs/synthetic_tiny.py --split val --index 3 --out x.png
+"""
+
+import argparse
+import importlib.util
+
+import cv2
+import numpy as np
+
+from vggt_occ_jax.data import pipeline, surroundocc
+from vggt_occ_jax.viz import report
+
+
+def sample_picture(sample, width=900) -> np.ndarray:
+  """RGB uint8 picture of a loader sample dict (images [S,H,W,3], optional occ [X,Y,Z]), `width` px wide."""
+  rows = [report.camera_mosaic(sample['images'], width)]
+  if 'occ' in sample:
+    rows += [report.bev_tile(sample['occ'], min(width // 2, 400)), report.legend(width)]
+  gap = np.full((report.PAD, width, 3), report.BACKGROUND, np.uint8)
+  out = []
+  for r in rows:
+    r = r[:, :width]
+    out += [np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=report.BACKGROUND), gap]
+  return np.concatenate(out[:-1], 0)
+
+
+def _data_cfg(config_path):
+  spec = importlib.util.spec_from_file_location('config', config_path)
+  mod = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(mod)
+  return mod.get_config().data
+
+
+def main(argv=None):
+  parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  parser.add_argument('--config', default='configs/synthetic_tiny.py', help='sizes (image, grid) come from here')
+  parser.add_argument('--root', default=None, help='data root (default: the config\'s data.root)')
+  parser.add_argument('--split', default='train', choices=('train', 'val'))
+  parser.add_argument('--index', type=int, default=0)
+  parser.add_argument('--augment', action='store_true', help='show the training augmentation (seed 0)')
+  parser.add_argument('--out', default='sample.png')
+  args = parser.parse_args(argv)
+  cfg = _data_cfg(args.config)
+  if args.root:
+    cfg.root = args.root
+  source = pipeline.make_source(cfg, args.split)
+  sample = source.load(args.index)
+  if args.augment:
+    from vggt_occ_jax.data import augment  # pylint: disable=g-import-not-at-top
+    sample = augment.random_augment(sample, np.random.default_rng(0), cfg.augment, cfg.pc_range)
+  cv2.imwrite(args.out, cv2.cvtColor(sample_picture(sample), cv2.COLOR_RGB2BGR))
+  print(f'{args.out}: sample {args.index} of {source!r}, cameras {list(surroundocc.CAM_NAMES)}')
+
+
+if __name__ == '__main__':
+  main()
