@@ -58,10 +58,8 @@ class CrossBlock(nnx.Module):
   def __init__(self, dim: int, *, num_levels: int, pada_cfg, ffn_ratio: float = 4.0, dtype=jnp.float32,
                rngs: nnx.Rngs):
     from vggt_occ_jax.models.occ.pada import PADA  # helper B's module
-    self.attn = PADA(dim, num_heads=pada_cfg.get('num_heads', 4), num_levels=num_levels,
-                     num_points=pada_cfg.get('num_points', 4), stage1=pada_cfg.get('stage1', True),
-                     stage2=pada_cfg.get('stage2', True), stage3=pada_cfg.get('stage3', True), dtype=dtype,
-                     rngs=rngs)
+    kw = pada_cfg.to_dict() if hasattr(pada_cfg, 'to_dict') else dict(pada_cfg)
+    self.attn = PADA(dim, num_levels=num_levels, dtype=dtype, rngs=rngs, **kw)
     self.norm1 = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
     self.ffn = FFN(dim, ratio=ffn_ratio, dtype=dtype, rngs=rngs)
     self.norm2 = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)

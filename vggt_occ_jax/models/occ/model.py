@@ -67,7 +67,7 @@ class VGGTOcc(nnx.Module):
     tokens = [t[:, :self.num_cameras] for t in tokens]
     if self.frozen:
       tokens = [jax.lax.stop_gradient(t) for t in tokens]
-    return self.neck.pyramid(tokens, images.shape[2:4], patch_start_idx)
+    return self.neck.pyramid(dict(zip(self.layers, tokens)), images.shape[2:4], patch_start_idx)
 
   def __call__(self, images, intrinsics, lidar2cam, *, return_gates: bool = False) -> dict:
     n = self.num_cameras

@@ -1,0 +1,82 @@
+"""VGGTOcc end to end at toy size: shapes, gates, frozen encoder, T = 2, the DINOv2 variant, bf16."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from configs import synthetic_tiny
+from vggt_occ_jax.models.occ.model import VGGTOcc, trainable_filter
+
+H, W = 28, 42  # 2 x 3 patches
+
+
+def _cfg(kind='vggt', frozen=True, dtype='float32'):
+  cfg = synthetic_tiny.get_config().model
+  cfg.dtype = dtype
+  enc = cfg.encoder
+  enc.kind, enc.frozen = kind, frozen
+  enc.img_size, enc.embed_dim, enc.depth, enc.num_heads = 42, 32, 2, 2
+  enc.dino_embed_dim, enc.dino_depth, enc.dino_num_heads = 32, 2, 2
+  enc.layers = (0, 1, 1, 1) if kind == 'vggt' else (0, 1, 0, 1)
+  cfg.neck.features, cfg.neck.out_channels = 8, (8, 8, 16, 16)
+  cfg.head.dims = (16, 16, 8)
+  cfg.head.pada.num_points = 2
+  cfg.head.grid_size = (8, 8, 4)
+  return cfg
+
+
+def _inputs(t=1):
+  rng = np.random.default_rng(0)
+  s = 6 * t
+  k = np.tile(np.array([[20., 0, 21], [0, 20, 14], [0, 0, 1]], np.float32), (1, s, 1, 1))
+  yaw = np.linspace(0, 2 * np.pi, 6, endpoint=False)
+  l2c = np.zeros((1, s, 4, 4), np.float32)
+  for i in range(s):  # camera i looks along (sin, cos) of yaw, OpenCV axes
+    c, sn = np.cos(yaw[i % 6]), np.sin(yaw[i % 6])
+    l2c[0, i, :3, :3] = [[c, -sn, 0], [0, 0, -1], [sn, c, 0]]
+    l2c[0, i, 3, 3] = 1
+  return (jnp.asarray(rng.uniform(size=(1, s, H, W, 3)), jnp.float32), jnp.asarray(k), jnp.asarray(l2c))
+
+
+@pytest.fixture(scope='module')
+def model():
+  return VGGTOcc(_cfg(), rngs=nnx.Rngs(0))
+
+
+def test_forward_grads_frozen_encoder(model):
+  images, k, l2c = _inputs()
+
+  def loss(m):
+    out = m(images, k, l2c, return_gates=True)
+    return sum(jnp.mean(jax.nn.log_softmax(l)[..., 1]) for l in out['logits']), out
+
+  (_, out), grads = nnx.jit(nnx.value_and_grad(loss, has_aux=True))(model)
+  assert [l.shape for l in out['logits']] == [(1, 2, 2, 1, 17), (1, 4, 4, 2, 17), (1, 8, 8, 4, 17)]
+  assert [g.shape for g in out['gates']] == [(1, 2, 2, 1, 16), (1, 4, 4, 2, 8)]
+  assert all(np.isfinite(np.asarray(l)).all() for l in out['logits'])
+  enc = jax.tree.leaves(grads['encoder'])
+  assert enc and all(float(jnp.abs(g).max()) == 0 for g in enc)  # stop_gradient on the frozen encoder
+  cross = grads['decoder']['scales'][0][0]['attn']
+  assert any(float(jnp.abs(g).max()) > 0 for g in jax.tree.leaves(cross))  # PA-DA sees the features
+  assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(grads))
+
+
+def test_trainable_filter_excludes_frozen_encoder(model):
+  n = lambda f: sum(x.size for x in jax.tree.leaves(nnx.state(model, f)))
+  enc = sum(x.size for x in jax.tree.leaves(nnx.state(model.encoder, nnx.Param)))
+  assert enc > 0 and n(trainable_filter(_cfg())) == n(nnx.Param) - enc
+  assert n(trainable_filter(_cfg(frozen=False))) == n(nnx.Param)
+
+
+@pytest.mark.parametrize('kind,t,dtype', [('vggt', 2, 'float32'), ('dinov2', 1, 'bfloat16')])
+def test_abstract_variants(kind, t, dtype):
+  """T = 2 (only the current cameras reach the head), the per-view DINOv2 encoder, bf16: shapes and dtypes."""
+  cfg = _cfg(kind, dtype=dtype)
+  m = nnx.eval_shape(lambda: VGGTOcc(cfg, rngs=nnx.Rngs(0)))
+  assert all(p.dtype == jnp.float32 for p in jax.tree.leaves(nnx.state(m, nnx.Param)))
+  graphdef, state = nnx.split(m)
+  out = jax.eval_shape(lambda st, *a: nnx.merge(graphdef, st)(*a, return_gates=True), state, *_inputs(t))
+  assert [l.shape for l in out['logits']] == [(1, 2, 2, 1, 17), (1, 4, 4, 2, 17), (1, 8, 8, 4, 17)]
+  assert all(l.dtype == jnp.float32 for l in out['logits'])
