@@ -99,6 +99,7 @@ def get_config() -> ml_collections.ConfigDict:
   train.ema_decay = 0.999
   train.ema_warmup = False  # True: decay_t = min(ema_decay, (1 + t) / (10 + t))
   train.log_every = 50
+  train.tensorboard = True  # TensorBoard events in <workdir>/tb besides metrics.jsonl
   train.eval_every = 1000
   train.eval_batches = -1  # -1: the whole val split
   train.ckpt_every = 1000

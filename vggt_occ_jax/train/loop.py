@@ -58,10 +58,9 @@ def build_model(cfg: ml_collections.ConfigDict, rngs: nnx.Rngs) -> nnx.Module:
 
 
 def _val_data_cfg(cfg: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  """Validation batches are one micro-batch (batch_size / accum_steps) of unaugmented samples."""
+  """Validation batches are one micro-batch (batch_size / accum_steps); the val loader never augments."""
   data = ml_collections.ConfigDict(cfg.data.to_dict())
   data.batch_size = max(cfg.data.batch_size // cfg.train.accum_steps, 1)
-  data.augment = ml_collections.ConfigDict(dict(flip=False, rotate_deg=0.0, resize_max=0.0))
   return data
 
 
@@ -162,7 +161,7 @@ def train(cfg: ml_collections.ConfigDict, task: Task, *, resume: bool = False, p
     run.frozen = frozen if frozen is not None else run.frozen
     start = int(run.state.step)
     print(f'[train] resumed from step {start} ({ckpt.directory})', flush=True)
-  logger = log_lib.MetricLogger(cfg.workdir)
+  logger = log_lib.MetricLogger(cfg.workdir, tensorboard=tcfg.get('tensorboard', True))
   eval_step, val = None, None
   if task.val_data is not None:
     from vggt_occ_jax.train import evaluate as eval_lib  # pylint: disable=g-import-not-at-top

@@ -98,7 +98,7 @@ def make_train_step(graphdef: nnx.GraphDef, objective: Objective, tx: optax.Grad
         ema=keep(ema, state.ema), rest=keep(rest, state.rest), nonfinite=nonfinite,
         skipped=state.skipped + (~finite).astype(jnp.int32))
     metrics = dict(
-        loss=loss, **{f'loss/{k}': v for k, v in terms.items()}, grad_norm=optax.global_norm(grads),
+        loss=loss, **{f'loss/{k}': v for k, v in terms.items()}, grad_norm=optax.tree.norm(grads),
         lr=schedule(state.step - state.skipped), finite=finite.astype(jnp.int32), nonfinite=nonfinite,
         skipped=new_state.skipped)
     return new_state, metrics

@@ -1,0 +1,93 @@
+r"""Trains VGGT-Occ. With no arguments: the tiny synthetic default (configs/synthetic_tiny.py) on CPU.
+
+  python train.py                                          # generate data if missing, train, evaluate
+  python train.py --resume                                 # continue from the workdir's latest checkpoint
+  python train.py --config configs/surroundocc_nuscenes.py --config.model.encoder.checkpoint=weights/vggt_1b
+  python train.py --config.train.steps=100 --config.workdir=runs/try
+
+Multi-host: pass --coordinator_address=host:port --num_processes=N --process_id=i on every process (or set
+JAX_COORDINATOR_ADDRESS / JAX_NUM_PROCESSES / JAX_PROCESS_ID, or --distributed on a managed cluster where
+jax.distributed.initialize() finds them itself). On CPU the collectives go through gloo.
+"""
+
+import json
+import os
+import sys
+
+from absl import app
+from absl import flags
+from ml_collections import config_flags
+
+_CONFIG = config_flags.DEFINE_config_file(
+    'config', os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs', 'synthetic_tiny.py'),
+    'ml_collections config file (get_config()); override fields with --config.a.b=value.')
+_RESUME = flags.DEFINE_bool('resume', False, "continue from the workdir's latest checkpoint")
+_DISTRIBUTED = flags.DEFINE_bool('distributed', False, 'call jax.distributed.initialize() (auto-detect)')
+_COORDINATOR = flags.DEFINE_string('coordinator_address', os.environ.get('JAX_COORDINATOR_ADDRESS'),
+                                   'host:port of process 0 (multi-process)')
+_NUM_PROCESSES = flags.DEFINE_integer('num_processes', int(os.environ.get('JAX_NUM_PROCESSES', 1)),
+                                      'number of processes')
+_PROCESS_ID = flags.DEFINE_integer('process_id', int(os.environ.get('JAX_PROCESS_ID', 0)),
+                                   'index of this process')
+_PROGRESS = flags.DEFINE_bool('progress', True, 'show progress bars')
+
+
+def init_distributed():
+  """jax.distributed.initialize when asked (flags / env); gloo collectives for CPU devices."""
+  import jax  # pylint: disable=g-import-not-at-top
+  if not (_DISTRIBUTED.value or _COORDINATOR.value):
+    return
+  jax.config.update('jax_cpu_collectives_implementation', 'gloo')  # only affects the CPU backend
+  if _COORDINATOR.value:
+    jax.distributed.initialize(_COORDINATOR.value, _NUM_PROCESSES.value, _PROCESS_ID.value)
+  else:
+    jax.distributed.initialize()
+
+
+def results_table(rows: dict[str, dict]) -> str:
+  """Markdown table in the paper's Table 1 layout (percent); rows: name -> dict(iou, miou, per_class)."""
+  from vggt_occ_jax import evaluation  # pylint: disable=g-import-not-at-top
+  head = ['Method', 'IoU', 'mIoU', *evaluation.TABLE_HEADERS]
+  lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
+  for name, r in rows.items():
+    lines.append('| ' + ' | '.join([name] + [f'{100 * v:.2f}' for v in (r['iou'], r['miou'], *r['per_class'])])
+                 + ' |')
+  return '\n'.join(lines)
+
+
+def main(argv):
+  del argv
+  init_distributed()
+  import jax  # pylint: disable=g-import-not-at-top
+  from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
+  from vggt_occ_jax.train import loop  # pylint: disable=g-import-not-at-top
+  from vggt_occ_jax.train import prior  # pylint: disable=g-import-not-at-top
+
+  cfg = _CONFIG.value
+  if cfg.data.kind == 'synthetic':
+    if jax.process_index() == 0:
+      from vggt_occ_jax.data import synthetic  # pylint: disable=g-import-not-at-top
+      synthetic.ensure_dataset(cfg.data)
+    multihost_utils.sync_global_devices('synthetic dataset ready')
+  task = loop.occupancy_task()
+  result = loop.train(cfg, task, resume=_RESUME.value, progress=_PROGRESS.value)
+  val = result['val'] or loop.validate(result['run'], task, progress=_PROGRESS.value)
+  if jax.process_index() != 0:
+    return
+  rows = {f'VGGT-Occ (EMA, step {int(result["run"].state.step)})': val}
+  if cfg.data.kind == 'synthetic':
+    rows['per-voxel class prior'] = prior.prior_metrics(cfg.data, 'val', progress=_PROGRESS.value)
+  print(f'\nval ({val["num_samples"]} samples, T={val["num_frames"]}):\n{results_table(rows)}')
+  if len(rows) == 2:
+    base = rows['per-voxel class prior']
+    print(f'model - prior: IoU {100 * (val["iou"] - base["iou"]):+.2f}  mIoU {100 * (val["miou"] - base["miou"]):+.2f}'
+          ' points')
+  summary = {name: dict(iou=r['iou'], miou=r['miou'], per_class=[float(v) for v in r['per_class']])
+             for name, r in rows.items()}
+  with open(os.path.join(cfg.workdir, 'final_metrics.json'), 'w', encoding='utf-8') as f:
+    json.dump(summary, f, indent=2)
+  sys.stdout.flush()
+
+
+if __name__ == '__main__':
+  app.run(main)
