@@ -364,9 +364,13 @@ def voxelize(scene: Scene, grid_size, pc_range, origin=(0.0, 0.0)) -> np.ndarray
       n = max(2, int(np.ceil((a1 - a0) / (vs[a] / 2))) + 1)
       axes.append(np.linspace(a0, a1, n))
     pts = np.stack(np.meshgrid(*axes, indexing='ij'), -1).reshape(-1, 3)
-    if scene.ellipsoid[p]:
-      pts = pts[np.sum((pts / h) ** 2, -1) <= 1.0]
-      pts = np.concatenate([pts, np.zeros((1, 3))]) if (zlo <= c[2] <= zhi) else pts
+    if scene.ellipsoid[p]:  # inside samples plus a surface shell (a Fibonacci sphere, same spacing)
+      n = int(np.ceil(4 * np.pi * h.max() ** 2 / (vs.min() / 2) ** 2))
+      i = np.arange(n) + 0.5
+      zs, phi = 1 - 2 * i / n, np.pi * (1 + 5 ** 0.5) * i
+      shell = np.stack([np.sqrt(1 - zs ** 2) * np.cos(phi), np.sqrt(1 - zs ** 2) * np.sin(phi), zs], -1) * h
+      pts = np.concatenate([pts[np.sum((pts / h) ** 2, -1) <= 1.0], shell])
+      pts = pts[(pts[:, 2] >= zlo - c[2]) & (pts[:, 2] <= zhi - c[2])]
     cy, sy = np.cos(scene.yaw[p]), np.sin(scene.yaw[p])
     world = np.stack([cy * pts[:, 0] - sy * pts[:, 1], sy * pts[:, 0] + cy * pts[:, 1], pts[:, 2]], -1) + c
     idx = np.floor((world - lo) / vs).astype(np.int64)
@@ -584,11 +588,16 @@ def _cameras(image_hw):
   return k, cam2lidar, lidar2ego
 
 
+def scene_rng(seed, split, scene_id) -> np.random.Generator:
+  """The rng of one scene: its first draws are `make_scene`'s, so tests can rebuild the generator's scene."""
+  return np.random.default_rng([seed, 0 if split == 'train' else 1, scene_id])
+
+
 def _scene_samples(args):
   """Generates, renders and writes one scene; returns its info dicts. args = (data_cfg dict, split, scene id)."""
   cfg, split, scene_id, root = args
   syn = cfg['synthetic']
-  rng = np.random.default_rng([syn['seed'], 0 if split == 'train' else 1, scene_id])
+  rng = scene_rng(syn['seed'], split, scene_id)
   frames = syn['frames_per_scene']
   scene = make_scene(rng, frames)
   hw = tuple(cfg['image_size'])
