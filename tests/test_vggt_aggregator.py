@@ -1,0 +1,107 @@
+"""The Flax aggregator against the official PyTorch outputs, on every aggregator fixture found."""
+
+import functools
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import fixture_params, vggt_fixture_dirs
+from flax import nnx
+
+from vggt_occ_jax.models.vggt.dinov2 import normalize_images
+from weights_convert import load_aggregator
+
+# float32 port vs float32 torch; the reference's own float64-vs-float32 noise floor is 3.4e-6 and the
+# smallest real bug it lists (aggregator LN eps 1e-6) moves outputs by 1.75e-5.
+ATOL = 2e-5
+
+
+def aggregator_fixture_dirs():
+  """vggt fixture folders of aggregators (config.json with aggregator_kwargs; dpt_* hold DPT heads)."""
+  return [d for d in vggt_fixture_dirs() if "aggregator_kwargs" in json.loads((d / "config.json").read_text())]
+
+
+def _forward(model, images, layers=None):
+  return nnx.jit(lambda m, x: m(x, layers))(model, images)
+
+
+@functools.cache
+def _load_case(d):
+  """(fixture dir, loaded model, images [B,S,H,W,3], reference npz, outputs of the full forward)."""
+  model = load_aggregator(d / "weights.safetensors", d / "config.json")
+  images = jnp.asarray(np.load(d / "inputs.npz")["images"].transpose(0, 1, 3, 4, 2))
+  outs, psi = _forward(model, images)
+  return d, model, images, np.load(d / "outputs.npz"), ([np.asarray(o) for o in outs], psi)
+
+
+@pytest.fixture(scope="module", params=fixture_params(aggregator_fixture_dirs()))
+def case(request):
+  """Every aggregator fixture: the numeric checks."""
+  return _load_case(request.param)
+
+
+@pytest.fixture(scope="module", params=fixture_params(aggregator_fixture_dirs()[:1]))
+def first_case(request):
+  """One fixture (the first found) for the structural checks (layer picking, bf16, remat + grad)."""
+  return _load_case(request.param)
+
+
+def test_outputs_match_reference(case):
+  _, model, _, ref, (outs, psi) = case
+  names = sorted(k for k in ref.files if k.startswith("layer_"))
+  assert len(outs) == len(names) == model.cfg.depth
+  assert psi == int(ref["patch_start_idx"]) == 1 + model.cfg.num_register_tokens
+  for name, out in zip(names, outs):
+    assert out.shape == ref[name].shape
+    np.testing.assert_allclose(out, ref[name], rtol=0, atol=ATOL, err_msg=name)
+
+
+def test_dino_intermediates_match_debug(case):
+  d, model, images, _, _ = case
+  if not (d / "debug.npz").exists():
+    pytest.skip("no debug.npz")
+  dbg = np.load(d / "debug.npz")
+  b, s, h, w, _ = images.shape
+  vit = model.patch_embed
+  tokens, _ = nnx.jit(lambda v, x: v(x))(vit, normalize_images(images).reshape(b * s, h, w, 3))
+  r = vit.num_register_tokens
+  # intermediate tokens are O(1-10): same float32 tolerance as the outputs.
+  np.testing.assert_allclose(np.asarray(tokens[:, 1 + r:]), dbg["dino_x_norm_patchtokens"], rtol=0, atol=ATOL)
+  if "dino_x_norm_clstoken" in dbg.files:
+    np.testing.assert_allclose(np.asarray(tokens[:, 0]), dbg["dino_x_norm_clstoken"], rtol=0, atol=ATOL)
+    np.testing.assert_allclose(np.asarray(tokens[:, 1:1 + r]), dbg["dino_x_norm_regtokens"], rtol=0, atol=ATOL)
+
+
+def test_layer_selection(first_case):
+  _, model, images, _, (outs, _) = first_case
+  picked, _ = _forward(model, images, (-1, 0))
+  np.testing.assert_array_equal(np.asarray(picked[0]), outs[-1])
+  np.testing.assert_array_equal(np.asarray(picked[1]), outs[0])
+
+
+def test_bfloat16_forward_close(first_case):
+  d, _, images, ref, _ = first_case
+  model = load_aggregator(d / "weights.safetensors", d / "config.json", dtype=jnp.bfloat16)
+  outs, _ = _forward(model, images, (-1,))
+  assert outs[0].dtype == jnp.bfloat16
+  last = sorted(k for k in ref.files if k.startswith("layer_"))[-1]
+  err = np.abs(np.asarray(outs[0], np.float32) - ref[last])
+  # bf16 keeps 8 mantissa bits: per-op relative error ~4e-3 on O(1) LayerNorm-scaled tokens (|max| ~4).
+  assert err.mean() < 0.05 and err.max() < 0.5, (err.mean(), err.max())
+
+
+def test_remat_forward_equal_and_gradients_finite(first_case):
+  d, _, images, _, (outs, _) = first_case
+  model = load_aggregator(d / "weights.safetensors", d / "config.json", remat=True)
+  picked, _ = _forward(model, images, (0,))
+  np.testing.assert_allclose(np.asarray(picked[0]), outs[0], rtol=0, atol=1e-6)  # same maths, possibly re-fused
+  loss = lambda m: jnp.sum(jnp.sin(m(images, (0,))[0][0]))
+  grads = nnx.jit(nnx.grad(loss))(model)
+  leaves = jax.tree.leaves(grads)
+  assert all(np.all(np.isfinite(np.asarray(g))) for g in leaves)
+  # layer 0 needs frame/global block 0 only: the later blocks are not run and get exactly zero gradient.
+  for chain in (grads.frame_blocks, grads.global_blocks):
+    for g in jax.tree.leaves(nnx.state(chain)):
+      assert np.abs(np.asarray(g)[0]).max() > 0 and not np.asarray(g)[1:].any()
