@@ -29,6 +29,13 @@ def vggt_fixture_dirs() -> list[pathlib.Path]:
   return sorted(p.parent for p in (fixtures_dir() / "vggt").glob("*/config.json"))
 
 
+def vggt_aggregator_dirs() -> list[pathlib.Path]:
+  """The ``vggt/*/`` fixtures of aggregators (config.json with ``aggregator_kwargs``; dpt_* hold DPT heads)."""
+  import json
+
+  return [d for d in vggt_fixture_dirs() if "aggregator_kwargs" in json.loads((d / "config.json").read_text())]
+
+
 def fixture_params(paths):
   """pytest params with readable ids; fails loudly (not skips) when no fixture exists."""
   paths = list(paths)

@@ -1,13 +1,12 @@
 """The Flax aggregator against the official PyTorch outputs, on every aggregator fixture found."""
 
 import functools
-import json
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import fixture_params, vggt_fixture_dirs
+from conftest import fixture_params, vggt_aggregator_dirs
 from flax import nnx
 
 from vggt_occ_jax.models.vggt.dinov2 import normalize_images
@@ -17,10 +16,6 @@ from weights_convert import load_aggregator
 # smallest real bug it lists (aggregator LN eps 1e-6) moves outputs by 1.75e-5.
 ATOL = 2e-5
 
-
-def aggregator_fixture_dirs():
-  """vggt fixture folders of aggregators (config.json with aggregator_kwargs; dpt_* hold DPT heads)."""
-  return [d for d in vggt_fixture_dirs() if "aggregator_kwargs" in json.loads((d / "config.json").read_text())]
 
 
 def _forward(model, images, layers=None):
@@ -36,13 +31,13 @@ def _load_case(d):
   return d, model, images, np.load(d / "outputs.npz"), ([np.asarray(o) for o in outs], psi)
 
 
-@pytest.fixture(scope="module", params=fixture_params(aggregator_fixture_dirs()))
+@pytest.fixture(scope="module", params=fixture_params(vggt_aggregator_dirs()))
 def case(request):
   """Every aggregator fixture: the numeric checks."""
   return _load_case(request.param)
 
 
-@pytest.fixture(scope="module", params=fixture_params(aggregator_fixture_dirs()[:1]))
+@pytest.fixture(scope="module", params=fixture_params(vggt_aggregator_dirs()[:1]))
 def first_case(request):
   """One fixture (the first found) for the structural checks (layer picking, bf16, remat + grad)."""
   return _load_case(request.param)

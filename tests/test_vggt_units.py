@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import fixture_params, fixtures_dir, vggt_fixture_dirs
+from conftest import fixture_params, fixtures_dir, vggt_aggregator_dirs
 from flax import nnx
 from jax.test_util import check_grads
 
@@ -16,10 +16,6 @@ from vggt_occ_jax.models.vggt.pos_embed import interpolate_pos_embed
 
 UNIT = fixtures_dir() / "vggt" / "unit"
 
-
-def aggregator_fixture_dirs():
-  """vggt fixture folders of aggregators (config.json with aggregator_kwargs; dpt_* hold DPT heads)."""
-  return [d for d in vggt_fixture_dirs() if "aggregator_kwargs" in json.loads((d / "config.json").read_text())]
 
 
 TINY = AggregatorConfig(img_size=42, embed_dim=32, depth=2, num_heads=4, num_register_tokens=2,
@@ -66,7 +62,7 @@ def test_rope_matches_torch(i):
   np.testing.assert_allclose(out, data[f"case_{i}_out"], rtol=0, atol=1e-5)
 
 
-@pytest.mark.parametrize("fixture", fixture_params(aggregator_fixture_dirs()))
+@pytest.mark.parametrize("fixture", fixture_params(vggt_aggregator_dirs()))
 def test_rope_positions_match_fixture(fixture):
   if not (fixture / "debug.npz").exists() or "rope_pos" not in np.load(fixture / "debug.npz").files:
     pytest.skip("fixture has no rope_pos debug output")
@@ -122,7 +118,7 @@ def test_config_presets_and_validation():
     AggregatorConfig(patch_embed="conv")
 
 
-@pytest.mark.parametrize("fixture", fixture_params(aggregator_fixture_dirs()))
+@pytest.mark.parametrize("fixture", fixture_params(vggt_aggregator_dirs()))
 def test_config_from_fixture_json(fixture):
   meta = json.loads((fixture / "config.json").read_text())
   cfg = AggregatorConfig.from_json(fixture / "config.json")

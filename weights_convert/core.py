@@ -102,7 +102,7 @@ def abstract(make):
 # --- torch checkpoints ----------------------------------------------------------------------------------------
 
 def check_keys(shapes: Mapping[str, Sequence[int]], config: AggregatorConfig | None = None,
-               heads: Sequence[str] = ()) -> dict[str, int]:
+               heads: Sequence[str] = (), head_kwargs: Mapping[str, Mapping] | None = None) -> dict[str, int]:
   """Validates a full state_dict's {key: shape} against abstract modules (no allocation).
 
   Raises KeyMappingError listing every problem over all components; returns {component: param count} plus
@@ -110,7 +110,8 @@ def check_keys(shapes: Mapping[str, Sequence[int]], config: AggregatorConfig | N
   """
   cfg = config or AggregatorConfig.from_shapes(shapes)
   components = {AGGREGATOR: lambda r: Aggregator(cfg, rngs=r)}
-  components.update({h: (lambda r, h=h: build_head(h, cfg, rngs=r)) for h in heads})
+  kwargs = head_kwargs or {}
+  components.update({h: (lambda r, h=h: build_head(h, cfg, rngs=r, kwargs=kwargs.get(h))) for h in heads})
   missing, unexpected, misshaped, counts = [], [], [], {}
   for name, make in components.items():
     prefix = name + "."
@@ -131,24 +132,34 @@ def check_keys(shapes: Mapping[str, Sequence[int]], config: AggregatorConfig | N
   return counts
 
 
-def convert_checkpoint(checkpoint, output, *, config=None, heads: Sequence[str] = (), overwrite: bool = False):
-  """Torch checkpoint (.safetensors / .pt) -> converted orbax DIR (see the module docstring). Returns DIR."""
+def convert_checkpoint(checkpoint, output, *, config=None, heads: Sequence[str] = (),
+                       head_kwargs: Mapping[str, Mapping] | None = None, overwrite: bool = False):
+  """Torch checkpoint (.safetensors / .pt) -> converted orbax DIR (see the module docstring). Returns DIR.
+
+  head_kwargs: DPTHead kwargs per head (default: VGGT's, `HEADS`; a json `config` with a "heads" entry
+  {name: {dim_in, ...}} provides them too).
+  """
   import orbax.checkpoint as ocp
 
   output = pathlib.Path(output).absolute()
   if output.exists() and any(output.iterdir()) and not overwrite:
     raise FileExistsError(f"{output} is not empty (pass overwrite=True / --overwrite)")
+  if head_kwargs is None and config is not None and not isinstance(config, AggregatorConfig):
+    head_kwargs = json.loads(pathlib.Path(config).read_text()).get("heads")
+  known = {**HEADS, **(head_kwargs or {})}
+  head_kwargs = {h: {k: v for k, v in known[h].items() if k != "dim_in"} for h in heads}
   cfg = _resolve_config(config, lambda: io.read_shapes(checkpoint))
-  check_keys(io.read_shapes(checkpoint), cfg, heads)
+  check_keys(io.read_shapes(checkpoint), cfg, heads, head_kwargs)
   tensors = io.read_state_dict(checkpoint)
   output.mkdir(parents=True, exist_ok=True)
   ckptr = ocp.StandardCheckpointer()
   for name in (AGGREGATOR, *heads):
-    module = abstract(lambda r: Aggregator(cfg, rngs=r) if name == AGGREGATOR else build_head(name, cfg, rngs=r))
+    module = abstract(lambda r: Aggregator(cfg, rngs=r) if name == AGGREGATOR else
+                      build_head(name, cfg, rngs=r, kwargs=head_kwargs[name]))
     arrays = keymap.apply_rules(_strip(tensors, name + "."), rules_for(module), param_shapes(module))
     ckptr.save(output / name, _nest(arrays), force=overwrite)
   ckptr.wait_until_finished()
-  meta = {"aggregator": cfg.to_dict(), "heads": {h: HEADS[h] for h in heads}, "source": str(checkpoint)}
+  meta = {"aggregator": cfg.to_dict(), "heads": head_kwargs, "source": str(checkpoint)}
   (output / CONFIG_FILE).write_text(json.dumps(meta, indent=1))
   return output
 
@@ -202,6 +213,18 @@ def load_aggregator(checkpoint, config=None, *, dtype=jnp.float32, remat: bool =
   # Abstract construction (no random init): the strict load fills every param.
   model = nnx.eval_shape(lambda: Aggregator(config, dtype=dtype, remat=remat, rngs=nnx.Rngs(0)))
   return load_into(model, checkpoint, prefix=AGGREGATOR + ".")
+
+
+def load_dino_encoder(checkpoint, config=None, *, prefix: str = "", dtype=jnp.float32,
+                      remat: bool = False) -> DinoEncoder:
+  """A per-view DinoEncoder from a standalone DINOv2 state_dict (prefix "") or a VGGT checkpoint
+  (prefix "aggregator.patch_embed."); config: AggregatorConfig, json path, or None = from tensor shapes."""
+  if config is None:
+    config = AggregatorConfig.from_dino_shapes(io.read_shapes(checkpoint), prefix)
+  elif not isinstance(config, AggregatorConfig):
+    config = AggregatorConfig.from_json(config)
+  model = nnx.eval_shape(lambda: DinoEncoder(config, dtype=dtype, remat=remat, rngs=nnx.Rngs(0)))
+  return load_into(model, checkpoint, prefix=prefix)
 
 
 def load_into(model_or_state, checkpoint, prefix: str = "aggregator.", *, strict: bool = True):

@@ -136,6 +136,7 @@ def apply_rules(tensors: Mapping[str, object], rules: Iterable[Rule], targets: M
     if tuple(arr.shape) != want or (slot.stacked and not 0 <= layer < slot.shape[0]):
       misshaped.append(f"{key}: {tuple(arr.shape)} after transform, model wants "
                        f"{want}{f' at row {layer} of {slot.shape[0]}' if slot.stacked else ''}")
+      slot.sources[layer] = key  # reported as mis-shaped, not again as missing
       continue
     slot.sources[layer] = key
     if not shapes_only:

@@ -126,6 +126,31 @@ class AggregatorConfig:
     return cls.from_dict(json.loads(pathlib.Path(path).read_text()))
 
   @classmethod
+  def from_dino_shapes(cls, shapes: Mapping[str, Sequence[int]], prefix: str = "", **overrides) -> AggregatorConfig:
+    """The DINO fields from a standalone `dinov2_vit*14_reg` state_dict's {key: shape} (for DinoEncoder).
+
+    The aggregator fields get the same width and heads (unused by DinoEncoder); dino_num_heads is the
+    standard DINOv2 value for the width (else head_dim 64) unless overridden.
+    """
+    s = {k[len(prefix):]: tuple(v) for k, v in shapes.items() if k.startswith(prefix)}
+    if "pos_embed" not in s or "cls_token" not in s:
+      raise ValueError(f"no DINOv2 tensors under prefix {prefix!r}")
+    dim = s["cls_token"][-1]
+    patch = s["patch_embed.proj.weight"][-1]
+    heads = overrides.pop("dino_num_heads", _DINO_HEADS_BY_DIM.get(dim, dim // 64))
+    kw = dict(
+      img_size=math.isqrt(s["pos_embed"][1] - 1) * patch, patch_size=patch, embed_dim=dim, depth=1,
+      num_heads=heads, num_register_tokens=s.get("register_tokens", (1, 0))[1],
+      qkv_bias="blocks.0.attn.qkv.bias" in s, proj_bias="blocks.0.attn.proj.bias" in s,
+      ffn_bias="blocks.0.mlp.fc1.bias" in s,
+      patch_embed=next((n for n, a in DINO_ARCHS.items() if a[0] == dim), "dinov2_custom"),
+      dino_depth=len({k.split(".")[1] for k in s if k.startswith("blocks.")}), dino_num_heads=heads,
+      dino_mlp_ratio=s["blocks.0.mlp.fc1.weight"][0] / dim,
+    )
+    kw.update(overrides)
+    return cls(**kw)
+
+  @classmethod
   def from_shapes(cls, shapes: Mapping[str, Sequence[int]], prefix: str = "aggregator.",
                   **overrides) -> AggregatorConfig:
     """Infers the config from a state_dict's {key: shape} (keys under `prefix`).

@@ -1,0 +1,77 @@
+"""Checkpoint formats: .safetensors, .pt (plain and {"model": ...}), converted orbax DIR; the verify CLI."""
+
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from conftest import REPO_ROOT, fixture_params, vggt_aggregator_dirs
+from flax import nnx
+from safetensors.numpy import load_file
+
+from vggt_occ_jax.models.vggt.config import AggregatorConfig
+from vggt_occ_jax.models.vggt.dinov2 import DinoViT
+from weights_convert import convert_checkpoint, load_aggregator, load_into, verify
+
+FIXTURES = fixture_params(vggt_aggregator_dirs())
+
+
+def _params(model):
+  return {k: np.asarray(v) for k, v in nnx.to_flat_state(nnx.state(model, nnx.Param))}
+
+
+def _assert_same_params(a, b):
+  pa, pb = _params(a), _params(b)
+  assert pa.keys() == pb.keys()
+  for k in pa:
+    np.testing.assert_array_equal(pa[k], pb[k], err_msg=str(k))
+
+
+@pytest.mark.parametrize("fixture", FIXTURES)
+def test_pt_plain_and_wrapped_load_like_safetensors(fixture, tmp_path):
+  cfg = fixture / "config.json"
+  ref = load_aggregator(fixture / "weights.safetensors", cfg)
+  sd = {k: torch.from_numpy(v) for k, v in load_file(fixture / "weights.safetensors").items()}
+  torch.save(sd, tmp_path / "plain.pt")
+  torch.save({"model": sd, "optimizer": {"state": {}}, "epoch": 3}, tmp_path / "train.pt")
+  for name in ("plain.pt", "train.pt"):
+    _assert_same_params(load_aggregator(tmp_path / name, cfg), ref)
+
+
+@pytest.mark.parametrize("fixture", FIXTURES)
+def test_orbax_round_trip(fixture, tmp_path):
+  cfg = fixture / "config.json"
+  out = convert_checkpoint(fixture / "weights.safetensors", tmp_path / "conv", config=cfg)
+  ref = load_aggregator(fixture / "weights.safetensors", cfg)
+  _assert_same_params(load_aggregator(out), ref)  # config from DIR/config.json
+  vit = load_into(nnx.eval_shape(lambda: DinoViT(AggregatorConfig.from_json(cfg), rngs=nnx.Rngs(0))), out,
+                  prefix="aggregator.patch_embed.")
+  _assert_same_params(vit, ref.patch_embed)
+  with pytest.raises(FileExistsError):
+    convert_checkpoint(fixture / "weights.safetensors", out, config=cfg)
+  state = load_into(nnx.split(nnx.eval_shape(lambda: type(ref)(ref.cfg, rngs=nnx.Rngs(0)))), out)
+  np.testing.assert_array_equal(np.asarray(state["camera_token"][...]), np.asarray(ref.camera_token[...]))
+
+
+@pytest.mark.parametrize("fixture", FIXTURES)
+def test_verify_cli(fixture):
+  """The CLI as a user runs it (subprocess); ends with max_abs_err=<v>, exit 0 within tolerance."""
+  cmd = [sys.executable, "-m", "weights_convert.verify", "--checkpoint", str(fixture / "weights.safetensors"),
+         "--config", str(fixture / "config.json"), "--inputs", str(fixture / "inputs.npz"),
+         "--reference", str(fixture / "outputs.npz")]
+  env = dict(os.environ, JAX_PLATFORMS="cpu")
+  res = subprocess.run(cmd, cwd=REPO_ROOT, env=env, capture_output=True, text=True, timeout=300)
+  assert res.returncode == 0, res.stdout + res.stderr
+  lines = res.stdout.strip().splitlines()
+  assert lines[-1].startswith("max_abs_err=") and float(lines[-1].split("=")[1]) <= 2e-5
+  assert any(line.startswith("layer_00 ") and "max_rel=" in line for line in lines)
+
+
+def test_verify_fails_outside_tolerance(capsys):
+  fixture = vggt_aggregator_dirs()[0]
+  argv = ["--checkpoint", str(fixture / "weights.safetensors"), "--config", str(fixture / "config.json"),
+          "--inputs", str(fixture / "inputs.npz"), "--reference", str(fixture / "outputs.npz"), "--atol", "1e-12"]
+  assert verify.main(argv) == 1
+  assert capsys.readouterr().out.strip().splitlines()[-1].startswith("max_abs_err=")
