@@ -119,7 +119,7 @@ class PADA(nnx.Module):
     """s_{h,l} log(sigma_min(J at points) + 1e-5), no gradient to the points.
 
     points [B, Q, heads, L, P, 3] (shifted points) or [B, Q, 1, 1, 1, 3] (p_ref) in the LiDAR frame,
-    camera batch [B, N] -> [B, N, Q, heads|1, L|1, P|1] float32.
+    camera batch [B, N] -> [B, N, Q, heads|1, L|1, P|1] in the points' dtype.
     """
     pts = jax.lax.stop_gradient(points)[:, None]
     sig = jax.lax.stop_gradient(sigma_min(projection_jacobian(camera, pts)))
@@ -189,12 +189,13 @@ class PADA(nnx.Module):
     b, q, c = query.shape
     n = value.shape[0] // b
     hd, lv, pt = self.num_heads, self.num_levels, self.num_points
+    acc = jnp.promote_types(ref_points.dtype, jnp.promote_types(query.dtype, jnp.float32))  # >= float32
     ref_cam = ref_points[:, None]  # [B, 1, Q, 3] against cameras [B, N]
     if self.stage3:
       jac_ref, (uv_ref, _, seen) = projection_jacobian(camera, ref_cam, with_projection=True)
     else:
       uv_ref, _, seen = camera.project(ref_cam)  # [B, N, Q, 2], [B, N, Q]
-    logits = self.attention_weights(query).astype(jnp.float32).reshape(b, 1, q, hd, lv, pt)
+    logits = self.attention_weights(query).astype(acc).reshape(b, 1, q, hd, lv, pt)
 
     in_front = None
     if self.stage1:
@@ -203,8 +204,8 @@ class PADA(nnx.Module):
       in_front = depth > DEPTH_EPS
     else:
       points = ref_points[:, :, None, None, None, :]
-      wh = jnp.asarray([[w, h] for h, w in shapes], jnp.float32).reshape(lv, 1, 2)
-      off = self.sampling_offsets(query).astype(jnp.float32).reshape(b, 1, q, hd, lv, pt, 2) / wh
+      wh = jnp.asarray([[w, h] for h, w in shapes], ref_points.dtype).reshape(lv, 1, 2)
+      off = self.sampling_offsets(query).astype(ref_points.dtype).reshape(b, 1, q, hd, lv, pt, 2) / wh
       loc = uv_ref[:, :, :, None, None, None, :] + off.astype(uv_ref.dtype)
     if self.stage2:
       logits = logits + self.stage2_bias(points, camera)
@@ -218,16 +219,16 @@ class PADA(nnx.Module):
     sampled = ms_deform_sample(value, shapes, loc.reshape(b * n, q, hd, lv, pt, 2),
                                attn.reshape(b * n, q, hd, lv, pt)).reshape(b, n, q, c)
 
-    seen_f = seen.astype(jnp.float32)[..., None]  # [B, N, Q, 1]
+    seen_f = seen.astype(acc)[..., None]  # [B, N, Q, 1]
     aux = {"mask": seen}
     if self.stage3:
-      gate_logits = self._gates(query, jac_ref, seen).astype(jnp.float32)
+      gate_logits = self._gates(query, jac_ref, seen).astype(acc)
       log_gate = jnp.where(seen[..., None], jax.nn.log_sigmoid(gate_logits), _MASKED_LOGIT)
       weight = jax.nn.softmax(log_gate, axis=1) * seen_f  # = m gamma / sum_n m gamma; 0 if unseen by all
       aux["gate"] = jnp.mean(jax.nn.sigmoid(gate_logits) * seen_f, -1)
     else:
       weight = seen_f / jnp.maximum(jnp.sum(seen_f, axis=1, keepdims=True), 1.0)
-    slots = jnp.sum(weight * sampled.astype(jnp.float32), axis=1)
+    slots = jnp.sum(weight * sampled.astype(acc), axis=1)
     aux["camera_weight"] = jnp.mean(weight, -1)
     out = self.output_proj(slots.astype(self.dtype)) + query
     return out.astype(query.dtype), aux
