@@ -69,11 +69,13 @@ def test_dino_intermediates_match_debug(case):
     np.testing.assert_allclose(np.asarray(tokens[:, 1:1 + r]), dbg["dino_x_norm_regtokens"], rtol=0, atol=ATOL)
 
 
-def test_layer_selection(first_case):
-  _, model, images, _, (outs, _) = first_case
+def test_layer_selection_with_remat(first_case):
+  d, _, images, _, (outs, _) = first_case
+  model = load_aggregator(d / "weights.safetensors", d / "config.json", remat=True)
   picked, _ = _forward(model, images, (-1, 0))
-  np.testing.assert_array_equal(np.asarray(picked[0]), outs[-1])
-  np.testing.assert_array_equal(np.asarray(picked[1]), outs[0])
+  # remat only changes what the backward pass stores; the forward may fuse differently (fp32 ulps).
+  np.testing.assert_allclose(np.asarray(picked[0]), outs[-1], rtol=0, atol=1e-6)
+  np.testing.assert_allclose(np.asarray(picked[1]), outs[0], rtol=0, atol=1e-6)
 
 
 def test_bfloat16_forward_close(first_case):
@@ -87,15 +89,12 @@ def test_bfloat16_forward_close(first_case):
   assert err.mean() < 0.05 and err.max() < 0.5, (err.mean(), err.max())
 
 
-def test_remat_forward_equal_and_gradients_finite(first_case):
-  d, _, images, _, (outs, _) = first_case
+def test_remat_gradients_finite_and_truncated(first_case):
+  d, _, images, _, _ = first_case
   model = load_aggregator(d / "weights.safetensors", d / "config.json", remat=True)
-  picked, _ = _forward(model, images, (0,))
-  np.testing.assert_allclose(np.asarray(picked[0]), outs[0], rtol=0, atol=1e-6)  # same maths, possibly re-fused
   loss = lambda m: jnp.sum(jnp.sin(m(images, (0,))[0][0]))
   grads = nnx.jit(nnx.grad(loss))(model)
-  leaves = jax.tree.leaves(grads)
-  assert all(np.all(np.isfinite(np.asarray(g))) for g in leaves)
+  assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
   # layer 0 needs frame/global block 0 only: the later blocks are not run and get exactly zero gradient.
   for chain in (grads.frame_blocks, grads.global_blocks):
     for g in jax.tree.leaves(nnx.state(chain)):

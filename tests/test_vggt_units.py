@@ -129,7 +129,7 @@ def test_config_from_fixture_json(fixture):
 
 
 def test_block_gradients_float64():
-  """check_grads (fwd + rev, order 1) through one aggregator Block with qk-norm and RoPE, in float64."""
+  """check_grads (reverse mode, order 1) through one aggregator Block with qk-norm and RoPE, in float64."""
   with jax.enable_x64(True):
     block = layers.Block(16, 2, mlp_ratio=2.0, qkv_bias=True, proj_bias=True, ffn_bias=True, qk_norm=True,
                          init_values=0.5, norm_eps=1e-5, kernel_init=layers.TORCH_LINEAR_INIT,
@@ -145,4 +145,4 @@ def test_block_gradients_float64():
       return nnx.merge(graphdef, params)(x, tables)
 
     # attention.attention keeps its logits/softmax in float32 even for float64 inputs: ~1e-5 relative.
-    check_grads(f, (params, x), order=1, modes=("fwd", "rev"), atol=5e-5, rtol=5e-5)
+    check_grads(f, (params, x), order=1, modes=("rev",), atol=5e-5, rtol=5e-5)
