@@ -53,7 +53,8 @@ def build_model(cfg: ml_collections.ConfigDict, rngs: nnx.Rngs) -> nnx.Module:
     if cfg.model.encoder.checkpoint:
       weights_convert.load_into(model.encoder, cfg.model.encoder.checkpoint, prefix='aggregator.')
     if cfg.model.neck.checkpoint:
-      weights_convert.load_into(model.neck, cfg.model.neck.checkpoint, prefix='depth_head.')
+      # strict=False: the neck stops at refinenet2; depth_head's refinenet1 / output convs are not used.
+      weights_convert.load_into(model.neck, cfg.model.neck.checkpoint, prefix='depth_head.', strict=False)
   return model
 
 
@@ -98,22 +99,32 @@ def compute_dtype(cfg: ml_collections.ConfigDict):
   return jnp.dtype(cfg.model.dtype)
 
 
-def setup(cfg: ml_collections.ConfigDict, task: Task, *, mesh: jax.sharding.Mesh | None = None) -> Run:
-  """Builds the model on the host, splits it, places state and frozen params on the mesh, jits the step."""
+def setup(cfg: ml_collections.ConfigDict, task: Task, *, mesh: jax.sharding.Mesh | None = None,
+          abstract: bool = False) -> Run:
+  """Builds the model on the host, splits it, places state and frozen params on the mesh, jits the step.
+
+  abstract=True builds nothing: state and frozen are jax.ShapeDtypeStructs with shardings (for
+  `run.train_step.lower(run.state, run.frozen, batch_spec).compile()` without weights)."""
   mesh = mesh or mesh_lib.make_mesh(cfg.mesh)
-  model = task.make_model(cfg, nnx.Rngs(cfg.seed))
+  make = lambda: task.make_model(cfg, nnx.Rngs(cfg.seed))
+  model = nnx.eval_shape(make) if abstract else make()
   graphdef, params, frozen, rest = state_lib.split_model(model, task.trainable(cfg))
   del model
   if compute_dtype(cfg) != jnp.float32:  # frozen weights only ever meet the compute dtype
-    frozen = state_lib.cast_floating(frozen, compute_dtype(cfg))
+    cast = lambda f: state_lib.cast_floating(f, compute_dtype(cfg))
+    frozen = jax.eval_shape(cast, frozen) if abstract else cast(frozen)
   tx = make_optimizer(cfg.train)
   create = lambda p, r: state_lib.create_state(p, r, tx, cfg.seed)
   abstract_state = jax.eval_shape(create, params, rest)
   state_shardings = mesh_lib.state_shardings(mesh, abstract_state)
   frozen_shardings = mesh_lib.state_shardings(mesh, frozen)
-  params, rest = mesh_lib.to_global((params, rest), (state_shardings.params, state_shardings.rest))
-  state = jax.jit(create, out_shardings=state_shardings)(params, rest)
-  frozen = mesh_lib.to_global(frozen, frozen_shardings)
+  if abstract:
+    state = mesh_lib.abstract(abstract_state, state_shardings)
+    frozen = mesh_lib.abstract(frozen, frozen_shardings)
+  else:
+    params, rest = mesh_lib.to_global((params, rest), (state_shardings.params, state_shardings.rest))
+    state = jax.jit(create, out_shardings=state_shardings)(params, rest)
+    frozen = mesh_lib.to_global(frozen, frozen_shardings)
   batch_sharding = mesh_lib.batch_sharding(mesh)
   step_fn = step_lib.make_train_step(graphdef, task.objective(cfg), tx, cfg.train)
   train_step = step_lib.jit_train_step(step_fn, state_shardings, frozen_shardings, batch_sharding,
