@@ -12,7 +12,7 @@ from flax import nnx
 from safetensors.numpy import load_file
 
 from vggt_occ_jax.models.vggt.config import AggregatorConfig
-from vggt_occ_jax.models.vggt.dinov2 import DinoViT
+from vggt_occ_jax.models.vggt.dinov2 import DinoEncoder, DinoViT
 from weights_convert import convert_checkpoint, load_aggregator, load_into, verify
 
 FIXTURES = fixture_params(vggt_aggregator_dirs())
@@ -49,6 +49,10 @@ def test_orbax_round_trip(fixture, tmp_path):
   vit = load_into(nnx.eval_shape(lambda: DinoViT(AggregatorConfig.from_json(cfg), rngs=nnx.Rngs(0))), out,
                   prefix="aggregator.patch_embed.")
   _assert_same_params(vit, ref.patch_embed)
+  for src, prefix in ((out, "aggregator."), (fixture / "weights.safetensors", "aggregator.")):
+    enc = load_into(nnx.eval_shape(lambda: DinoEncoder(AggregatorConfig.from_json(cfg), rngs=nnx.Rngs(0))), src,
+                    prefix=prefix)
+    _assert_same_params(enc.patch_embed, ref.patch_embed)
   with pytest.raises(FileExistsError):
     convert_checkpoint(fixture / "weights.safetensors", out, config=cfg)
   state = load_into(nnx.split(nnx.eval_shape(lambda: type(ref)(ref.cfg, rngs=nnx.Rngs(0)))), out)

@@ -150,15 +150,16 @@ def convert_checkpoint(checkpoint, output, *, config=None, heads: Sequence[str] 
   head_kwargs = {h: {k: v for k, v in known[h].items() if k != "dim_in"} for h in heads}
   cfg = _resolve_config(config, lambda: io.read_shapes(checkpoint))
   check_keys(io.read_shapes(checkpoint), cfg, heads, head_kwargs)
-  tensors = io.read_state_dict(checkpoint)
   output.mkdir(parents=True, exist_ok=True)
   ckptr = ocp.StandardCheckpointer()
-  for name in (AGGREGATOR, *heads):
+  for name in (AGGREGATOR, *heads):  # one component in memory at a time
     module = abstract(lambda r: Aggregator(cfg, rngs=r) if name == AGGREGATOR else
                       build_head(name, cfg, rngs=r, kwargs=head_kwargs[name]))
-    arrays = keymap.apply_rules(_strip(tensors, name + "."), rules_for(module), param_shapes(module))
+    tensors = _strip(io.read_state_dict(checkpoint, name + "."), name + ".")
+    arrays = keymap.apply_rules(tensors, rules_for(module), param_shapes(module))
+    del tensors
     ckptr.save(output / name, _nest(arrays), force=overwrite)
-  ckptr.wait_until_finished()
+    ckptr.wait_until_finished()
   meta = {"aggregator": cfg.to_dict(), "heads": head_kwargs, "source": str(checkpoint)}
   (output / CONFIG_FILE).write_text(json.dumps(meta, indent=1))
   return output
@@ -230,8 +231,8 @@ def load_dino_encoder(checkpoint, config=None, *, prefix: str = "", dtype=jnp.fl
 def load_into(model_or_state, checkpoint, prefix: str = "aggregator.", *, strict: bool = True):
   """Loads a component of a checkpoint into a module (in place, returned) or into an nnx.State (returned).
 
-  checkpoint: a torch file (keys under `prefix` are used, e.g. "aggregator.", "depth_head.",
-  "aggregator.patch_embed." for a DinoViT / DinoEncoder, "" for a standalone DINOv2 state_dict) or a converted
+  checkpoint: a torch file (keys under `prefix` are used, e.g. "aggregator.", "depth_head.", "" for a standalone
+  DINOv2 state_dict; a DinoViT / DinoEncoder given an aggregator's prefix takes its patch_embed) or a converted
   DIR (the first part of `prefix` names the component, the rest a sub-module path in it). The target's type
   picks the key table (Aggregator, DinoViT, DinoEncoder, DPTHead); for an nnx.State, pass the module's graph
   via nnx.split first and give `model_or_state=(graphdef, state)`. strict=False ignores checkpoint tensors the
@@ -245,6 +246,8 @@ def load_into(model_or_state, checkpoint, prefix: str = "aggregator.", *, strict
   module = model_or_state
   if is_converted(checkpoint):
     return fill(module, _restore_sub(module, checkpoint, prefix, strict))
+  if isinstance(module, (DinoViT, DinoEncoder)) and prefix + "patch_embed.pos_embed" in io.read_shapes(checkpoint):
+    prefix += "patch_embed."  # an aggregator's prefix: its ViT
   return convert_module(module, _strip(io.read_state_dict(checkpoint, prefix), prefix), strict=strict)
 
 
@@ -255,8 +258,9 @@ def _restore_sub(module, directory, prefix: str, strict: bool):
   if name not in (AGGREGATOR, *meta["heads"]):
     raise FileNotFoundError(f"{directory} has no component {name!r} (converted: {[AGGREGATOR, *meta['heads']]})")
   sub = keymap.parse_path(".".join(sub)) if sub else ()
-  if isinstance(module, DinoEncoder) and sub == ("patch_embed",):
-    sub = ()  # DinoEncoder holds the ViT at .patch_embed, like the Aggregator
+  dino = isinstance(module, (DinoViT, DinoEncoder))
+  if dino and name == AGGREGATOR and not sub:
+    sub = ("patch_embed",)  # an aggregator's prefix: its ViT
   want = param_shapes(module)
   cfg = AggregatorConfig.from_dict(meta[AGGREGATOR])
   make = (lambda r: Aggregator(cfg, rngs=r)) if name == AGGREGATOR else (
@@ -264,6 +268,8 @@ def _restore_sub(module, directory, prefix: str, strict: bool):
   full = param_shapes(abstract(make))
   stored = restore_component(directory, name, full)
   stored = {p[len(sub):]: a for p, a in stored.items() if p[:len(sub)] == sub}
+  if isinstance(module, DinoEncoder):
+    stored = {("patch_embed", *p): a for p, a in stored.items()}  # it holds the ViT at .patch_embed
   missing = [keymap.path_str(p) for p in want if p not in stored]
   misshaped = [f"{keymap.path_str(p)}: {stored[p].shape} stored, model wants {s}" for p, s in want.items()
                if p in stored and tuple(stored[p].shape) != s]
