@@ -16,6 +16,7 @@ process_index::process_count of the sampled order (multi-host data parallelism).
 
 import os
 
+from absl import flags
 import grain
 
 from vggt_occ_jax.data import augment, surroundocc
@@ -82,6 +83,8 @@ def make_loader(data_cfg, split: str, *, seed: int, shuffle: bool, num_epochs=No
     ops.append(Augment(data_cfg.augment, data_cfg.pc_range))
   ops.append(grain.transforms.Batch(batch_size=data_cfg.batch_size // process_count, drop_remainder=drop_remainder))
   workers = data_cfg.num_workers if num_workers is None else num_workers
+  if workers and not flags.FLAGS.is_parsed():  # grain's worker start reads absl flags (e.g. under pytest)
+    flags.FLAGS.mark_as_parsed()
   return grain.DataLoader(data_source=source, sampler=sampler, operations=ops, worker_count=workers,
                           shard_options=shard)
 

@@ -677,7 +677,7 @@ def generate_dataset(data_cfg, root, progress=True, workers=None) -> dict:
   jobs = []
   for split, n in (('train', syn['num_train']), ('val', syn['num_val'])):
     jobs += [(cfg, split, i, root) for i in range(-(-n // frames))]
-  workers = workers or min(os.cpu_count() or 1, syn.get('workers', 8))
+  workers = workers or min(os.cpu_count() or 1, data_cfg.synthetic.get('workers', 8))
   bar = tqdm.tqdm(total=len(jobs), desc=f'synthetic scenes -> {root}', unit='scene', disable=not progress)
   results = {}
   if workers > 1 and len(jobs) > 1:
