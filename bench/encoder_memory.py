@@ -56,11 +56,10 @@ def main():
   cfg = AggregatorConfig.vggt_1b()
   runs = [analyse(cfg, frames=s, hw=tuple(args.hw), layers=tuple(args.layers), dtype=jnp.dtype(args.dtype),
                   param_dtype=jnp.dtype(args.param_dtype), remat=args.remat) for s in args.frames]
-  from vggt_occ_jax.models.vggt import attention
   print(json.dumps(dict(
     bench="encoder_memory", model="VGGT-1B aggregator", compiled_for=jax.devices()[0].platform, executed=False,
     image_hw=args.hw, layers=args.layers, dtype=args.dtype, param_dtype=args.param_dtype, remat=args.remat,
-    attention_default=getattr(attention, "DEFAULT_IMPL", "see attention.attention"), runs=runs,
+    attention="attention.attention(impl='auto') as compiled for this backend", runs=runs,
     machine=platform.processor() or platform.machine(), cpu_count=os.cpu_count(), loadavg=os.getloadavg(),
     peak_rss_mib=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1))))
 
