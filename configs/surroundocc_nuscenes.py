@@ -75,7 +75,10 @@ def get_config() -> ml_collections.ConfigDict:
   neck.features = 256
   neck.out_channels = (256, 512, 1024, 1024)
   neck.checkpoint = config_dict.placeholder(str)  # depth_head weights for the DPT neck
+  model.num_cameras = 6
   head = model.head = ml_collections.ConfigDict()
+  head.grid_size = data.get_ref('grid_size')  # finest grid, linked to data (decoder scales derive from it)
+  head.pc_range = data.get_ref('pc_range')
   head.dims = (256, 256, 64)  # S0 = grid/4, S1 = grid/2, S2 = grid
   head.blocks = (('cross', 'conv', 'cross', 'conv'), ('cross', 'conv', 'conv'), ('conv', 'conv'))
   head.pada = ml_collections.ConfigDict()
@@ -85,8 +88,10 @@ def get_config() -> ml_collections.ConfigDict:
   head.pada.stage2 = True
   head.pada.stage3 = True
   head.fusion = 'channel_dw'  # 'none'|'add'|'scalar'|'channel'|'channel_dw'|'unet'
-  head.grid_size = data.get_ref('grid_size')  # finest grid, linked to data (decoder scales derive from it)
-  head.pc_range = data.get_ref('pc_range')
+  head.gate_hidden = 64  # gate MLP Linear(C_prev, 64)-SiLU-Linear(64, C)
+  head.ffn_ratio = 4.0  # cross-attention blocks' FFN
+  head.conv_mlp_ratio = 4.0  # ConvNeXt-style conv blocks
+  head.remat = False
 
   train = config.train = ml_collections.ConfigDict()
   train.steps = EPOCHS * (TRAIN_SAMPLES // EFFECTIVE_BATCH)  # optimizer steps (15620)
