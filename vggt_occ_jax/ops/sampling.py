@@ -5,8 +5,9 @@ Semantics (= ``F.grid_sample(mode='bilinear', padding_mode='zeros', align_corner
 (x W - 0.5, y H - 0.5), pixel centres at integer + 0.5 of the [0, 1] range; each of the 4 neighbouring taps
 contributes its bilinear weight if it lies inside the map, else zero.
 
-Implementation: every sample becomes 4 (row index, weight) taps; one row gather from the flattened value and a
-weighted sum over taps. No one-hot matrices: memory is linear in the number of samples. Derivatives with
+Implementation: every sample becomes 4 (row index, weight) taps into the flattened value; a scan over samples
+gathers their rows and accumulates the weighted sum. No one-hot matrices, no [samples, channels] tensor: memory
+is linear in the number of samples (indices and weights) plus the output. Derivatives with
 respect to value (a scatter-add), locations (through the bilinear weights) and weights come from autodiff.
 """
 
@@ -41,14 +42,29 @@ def _bilinear_taps(locations: jax.Array, height, width) -> tuple[jax.Array, jax.
   return jnp.stack(indices, -1), jnp.stack(weights, -1)
 
 
-def _gather_weighted(table: jax.Array, rows: jax.Array, weights: jax.Array) -> jax.Array:
+def _gather_weighted(table: jax.Array, rows: jax.Array, weights: jax.Array, taps_per_step: int = 4) -> jax.Array:
   """sum_k weights[..., k] * table[rows[..., k]]: table [R, C], rows/weights [..., K] -> [..., C].
 
-  Products and the sum are float32 (or wider) whatever the table's dtype; the result has the table's dtype.
+  A ``lax.scan`` over groups of ``taps_per_step`` taps (one bilinear sample) accumulates the sum, and each
+  group's gather is rematerialised in the backward pass, so no [..., K, C] tensor ever exists: memory is
+  O(K) per output row for indices and weights plus O(C) for the output. Products and the sum are float32 (or
+  wider) whatever the table's dtype; the result has the table's dtype.
   """
   acc = jnp.promote_types(jnp.promote_types(table.dtype, weights.dtype), jnp.float32)
-  gathered = table.at[rows].get(mode="promise_in_bounds")  # rows are in range by construction
-  out = jnp.sum(weights.astype(acc)[..., None] * gathered.astype(acc), axis=-2)
+  lead, k = rows.shape[:-1], rows.shape[-1]
+  step = taps_per_step if k % taps_per_step == 0 else k
+  rows = jnp.moveaxis(rows.reshape(*lead, k // step, step), -2, 0)
+  weights = jnp.moveaxis(weights.astype(acc).reshape(*lead, k // step, step), -2, 0)
+
+  @jax.checkpoint
+  def contribution(r, w):
+    gathered = table.at[r].get(mode="promise_in_bounds")  # rows are in range by construction
+    return jnp.sum(w[..., None] * gathered.astype(acc), axis=-2)
+
+  def body(total, xs):
+    return total + contribution(*xs), None
+
+  out, _ = jax.lax.scan(body, jnp.zeros((*lead, table.shape[-1]), acc), (rows, weights))
   return out.astype(table.dtype)
 
 
