@@ -61,3 +61,14 @@ def test_unknown_impl():
   q, k, v = _qkv((1, 4, 1, 8))
   with pytest.raises(ValueError):
     attn.attention(q, k, v, impl="nope")
+
+
+def test_implementation_context_sets_default():
+  q, k, v = _qkv((1, 16, 2, 8))
+  with attn.implementation("nope"):
+    with pytest.raises(ValueError):
+      attn.attention(q, k, v)
+  with attn.implementation("reference"):
+    hlo = jax.jit(attn.attention).lower(q, k, v).as_text()
+  assert "while" not in hlo  # the reference has no query-block loop
+  assert "while" in jax.jit(lambda a, b, c: attn.attention_chunked(a, b, c, block=8)).lower(q, k, v).as_text()

@@ -11,8 +11,13 @@ Implementations (``impl``):
   keeps it in cache: on CPU this is ~2.7x faster than ``"reference"`` at 3486 tokens.
 - ``"cudnn"``: ``jax.nn.dot_product_attention(implementation="cudnn")`` (GPU, fp16/bf16).
 - ``"auto"`` (default): cudnn on GPU for half-precision inputs, otherwise chunked.
+
+``with implementation("reference"): ...`` changes the default ``impl`` for calls traced inside it (used by
+benchmarks and tests to compare implementations inside whole models).
 """
 
+import contextlib
+import contextvars
 import math
 
 import jax
@@ -21,6 +26,19 @@ import jax.numpy as jnp
 
 # Bytes of fp32 logits per query block ([B, heads, n, N]); sized to stay in L2/L3 on CPU.
 _BLOCK_BYTES = 8 * 2**20
+
+
+_DEFAULT_IMPL = contextvars.ContextVar("attention_impl", default="auto")
+
+
+@contextlib.contextmanager
+def implementation(impl: str):
+  """Sets the implementation used by ``attention(...)`` calls without an explicit ``impl``."""
+  token = _DEFAULT_IMPL.set(impl)
+  try:
+    yield
+  finally:
+    _DEFAULT_IMPL.reset(token)
 
 
 def attention_reference(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
@@ -65,8 +83,9 @@ def attention_chunked(q: jax.Array, k: jax.Array, v: jax.Array, *, block: int | 
   return out.transpose(0, 2, 1, 3).astype(dtype)
 
 
-def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, impl: str = "auto") -> jax.Array:
+def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, impl: str | None = None) -> jax.Array:
   """Attention on [B, N, heads, hd] inputs (fp32 or bf16); returns [B, N, heads, hd] in q.dtype."""
+  impl = impl or _DEFAULT_IMPL.get()
   if impl == "auto":
     half = q.dtype in (jnp.bfloat16, jnp.float16)
     impl = "cudnn" if jax.default_backend() == "gpu" and half else "chunked"
