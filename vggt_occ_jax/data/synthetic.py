@@ -500,8 +500,9 @@ def render(scene, k, cam2world, hw, rng=None, flat=False):
     return (np.round(_COLOUR[label] * 255)).astype(np.uint8), label, depth
   pc = np.maximum(prim, 0)
   colour = np.where((prim >= 0)[..., None], scene.colour[pc], _COLOUR[label])
-  colour = colour * _texture(scene, prim, label, x)[..., None]
-  colour = _decals(scene, prim, label, x, colour)
+  loc = _local_unit(scene, prim, x)
+  colour = colour * _texture(prim, label, x, loc)[..., None]
+  colour = _decals(scene, prim, label, x, loc, colour)
   shade = 0.42 + 0.58 * np.clip(normal @ _SUN, 0, 1)
   fog = np.exp(-np.where(hit, depth, 0) / 140.0)[..., None]
   colour = colour * shade[..., None] * fog + np.array([0.7, 0.74, 0.8]) * (1 - fog)
@@ -522,10 +523,9 @@ def _local_unit(scene, prim, x):
   return np.where((prim >= 0)[..., None], loc / scene.half[pc], 0.0)
 
 
-def _texture(scene, prim, label, x):
+def _texture(prim, label, x, loc):
   """Multiplicative brightness pattern [H,W] per class (stripes, ribs, foliage and ground noise)."""
-  loc = _local_unit(scene, prim, x)
-  lx, lz = loc[..., 0], loc[..., 2]
+  lx = loc[..., 0]
   f = np.ones(label.shape)
   noise = _hash(np.floor(x[..., 0] * 3), np.floor(x[..., 1] * 3 + x[..., 2] * 5))
   veg = label == VEGETATION
@@ -540,9 +540,8 @@ def _texture(scene, prim, label, x):
   return f
 
 
-def _decals(scene, prim, label, x, colour):
+def _decals(scene, prim, label, x, loc, colour):
   """Class-specific colour patterns: windows, wheels, stripes, skin, lane markings."""
-  loc = _local_unit(scene, prim, x)
   lx, ly, lz = loc[..., 0], loc[..., 1], loc[..., 2]
   obj = prim >= 0
   glass, dark, white = np.array([0.12, 0.15, 0.2]), np.array([0.06, 0.06, 0.06]), np.array([0.95, 0.95, 0.95])
