@@ -44,7 +44,7 @@ def test_msda_matches_mmcv_f32(path):
 def test_msda_matches_mmcv_f64(path):
   d, shapes = _load(path)
   with jax.enable_x64(True):
-    got = _msda_value_and_grads(*(jnp.asarray(d[k], jnp.float64) for k in ("value",)), shapes,
+    got = jax.jit(_msda_value_and_grads, static_argnums=1)(*(jnp.asarray(d[k], jnp.float64) for k in ("value",)), shapes,
                                 *(jnp.asarray(d[k], jnp.float64)
                                   for k in ("sampling_locations", "attention_weights", "grad_output")))
     for key, g in zip(KEYS, got):

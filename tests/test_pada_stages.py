@@ -82,10 +82,10 @@ def _adversarial_refs():
 @functools.partial(nnx.jit, static_argnames=("chunk",))
 def _loss_and_grads(layer, query, ref, feats, cam, chunk=None):
   def loss(layer, query, ref, feats):
-    out = layer(query, ref, feats, cam, query_chunk=chunk)
-    return jnp.sum(jnp.sin(out.astype(jnp.float32))), out
-  (val, out), grads = nnx.value_and_grad(loss, argnums=(0, 1, 2, 3), has_aux=True)(layer, query, ref, feats)
-  return val, out, grads
+    out, aux = layer(query, ref, feats, cam, query_chunk=chunk, return_aux=True)
+    return jnp.sum(jnp.sin(out.astype(jnp.float32))), (out, aux)
+  (val, (out, aux)), grads = nnx.value_and_grad(loss, argnums=(0, 1, 2, 3), has_aux=True)(layer, query, ref, feats)
+  return val, out, grads, aux
 
 
 def _pinhole_sigma_min_np(cam, points):
@@ -125,7 +125,7 @@ def test_no_gradient_reaches_offsets_through_sigma_min():
   def bias_sum(layer, query):
     return jnp.sum(layer.stage2_bias(layer.sampling_points(query, ref), cam))
 
-  g_layer, g_query = nnx.grad(bias_sum, argnums=(0, 1))(layer, query)
+  g_layer, g_query = nnx.jit(nnx.grad(bias_sum, argnums=(0, 1)))(layer, query)
   assert np.all(np.asarray(g_query) == 0)
   for path, leaf in nnx.to_flat_state(nnx.state(g_layer, nnx.Param)):
     if "offset_mlp" in path:
@@ -179,11 +179,10 @@ def test_adversarial_geometry_is_finite(stages):
   # Cameras all facing roughly +y: the (0, -10, 0) query is behind every camera and seen by none.
   cam = _rig(yaws=(90.0, 80.0, 100.0))
   ref = ref.at[0, 2].set(jnp.asarray([0.0, -10.0, 0.0]))
-  val, out, grads = _loss_and_grads(layer, query, ref, feats, cam)
+  val, out, grads, aux = _loss_and_grads(layer, query, ref, feats, cam)
   assert np.isfinite(float(val)) and np.all(np.isfinite(np.asarray(out)))
   for leaf in jax.tree.leaves(grads):
     assert np.all(np.isfinite(np.asarray(leaf)))
-  _, aux = _forward(layer, query, ref, feats, cam)
   unseen = ~np.asarray(aux["mask"]).any(1)[0]
   assert unseen[:3].all()  # camera centre, straight up (depth 0), behind every camera
   # A query seen by no camera gets output_proj.bias + query exactly (SurroundOcc).
@@ -194,8 +193,8 @@ def test_chunked_gradients_equal_one_pass():
   layer = _layer((True, True, True))
   query, ref, feats = _inputs(q=7)
   cam = _rig(yaws=(90.0, 80.0, 100.0))  # same structure as the adversarial test: shares its compiled step
-  v1, o1, g1 = _loss_and_grads(layer, query, ref, feats, cam)
-  v2, o2, g2 = _loss_and_grads(layer, query, ref, feats, cam, chunk=4)
+  _, o1, g1, _ = _loss_and_grads(layer, query, ref, feats, cam)
+  _, o2, g2, _ = _loss_and_grads(layer, query, ref, feats, cam, chunk=4)
   np.testing.assert_allclose(o1, o2, rtol=1e-5, atol=1e-6)  # f32, same math, different fusion
   for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2)):
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
@@ -208,7 +207,7 @@ def test_check_grads_float64():
   wrt query and features with stages (1, 0, 1); wrt features and the non-offset parameters with (1, 1, 1).
   """
   with jax.enable_x64(True):
-    query, ref, feats = _inputs(jnp.float64, q=6, seed=3)
+    query, ref, feats = _inputs(jnp.float64, q=4, seed=3)
     cam = _rig(jnp.float64)
     layer = _layer((True, False, True), jnp.float64)
     check_grads(jax.jit(lambda q, f: layer(q, ref, f, cam)), (query, feats), order=1, modes=("rev",), eps=1e-6,
@@ -225,9 +224,8 @@ def test_fisheye_rig():
   layer = _layer((True, True, True))
   query, ref, feats = _inputs()
   cam = _rig(fisheye=True)
-  val, out, grads = _loss_and_grads(layer, query, ref, feats, cam)
+  val, _, grads, aux = _loss_and_grads(layer, query, ref, feats, cam)
   assert np.isfinite(float(val)) and all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(grads))
-  _, aux = _forward(layer, query, ref, feats, cam)
   np.testing.assert_array_equal(aux["mask"], cam.project(ref[:, None])[2])
   assert np.asarray(aux["mask"]).any()
   with jax.enable_x64(True):

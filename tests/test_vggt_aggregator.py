@@ -93,7 +93,8 @@ def test_remat_gradients_finite_and_truncated(first_case):
   d, _, images, _, _ = first_case
   model = load_aggregator(d / "weights.safetensors", d / "config.json", remat=True)
   loss = lambda m: jnp.sum(jnp.sin(m(images, (0,))[0][0]))
-  grads = nnx.jit(nnx.grad(loss))(model)
+  blocks = nnx.Any(nnx.PathContains("frame_blocks"), nnx.PathContains("global_blocks"))
+  grads = nnx.jit(nnx.grad(loss, argnums=nnx.DiffState(0, blocks)))(model)  # the scanned, remat'ed chains
   assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
   # layer 0 needs frame/global block 0 only: the later blocks are not run and get exactly zero gradient.
   for chain in (grads.frame_blocks, grads.global_blocks):

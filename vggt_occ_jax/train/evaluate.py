@@ -137,3 +137,13 @@ def evaluate(model_or_state, loader: Iterable[dict], *, num_batches: int | None 
   result = evaluation.iou_from_counts(counts)
   return dict(iou=result["iou"], miou=result["miou"], per_class=[float(v) for v in result["per_class"]],
               counts=counts.tolist(), num_samples=num_samples, num_frames=num_frames)
+
+
+def results_table(rows: dict[str, dict]) -> str:
+  """Markdown table in the paper's Table 1 layout (percent): name -> dict(iou, miou, per_class [16])."""
+  head = ["Method", "IoU", "mIoU", *evaluation.TABLE_HEADERS]
+  lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+  for name, r in rows.items():
+    vals = [f"{100 * float(v):.2f}" for v in (r["iou"], r["miou"], *r["per_class"])]
+    lines.append("| " + " | ".join([name, *vals]) + " |")
+  return "\n".join(lines)

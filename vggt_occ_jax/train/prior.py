@@ -54,17 +54,19 @@ def prior_from_counts(counts: np.ndarray) -> np.ndarray:
 def split_labels(data_cfg: ml_collections.ConfigDict, split: str, *, progress: bool = True, desc: str = ""):
   """Yields the unaugmented occ batches [B,X,Y,Z] of one split, each sample once, in dataset order."""
   from vggt_occ_jax.data import pipeline  # local: the data stack is heavy and only needed here
-  cfg = ml_collections.ConfigDict(data_cfg.to_dict())
-  with cfg.unlocked():
-    cfg.augment = ml_collections.ConfigDict(dict(flip=False, rotate_deg=0.0, resize_max=0.0))
-  loader = pipeline.make_loader(cfg, split, seed=0, shuffle=False, num_epochs=1)
+  loader = pipeline.make_loader(data_cfg, split, seed=0, shuffle=False, num_epochs=1, augment_data=False,
+                                drop_remainder=False, process_index=0, process_count=1)
   for batch in tqdm.tqdm(loader, desc=desc or f"labels[{split}]", disable=not progress, leave=False):
     yield np.asarray(batch["occ"])
 
 
 def _cache_path(data_cfg: ml_collections.ConfigDict) -> str:
-  """The prior's cache file inside the data root, keyed by everything that changes the train labels."""
-  key = json.dumps(dict(info=str(data_cfg.train_info), grid=list(data_cfg.grid_size),
+  """The prior's cache file inside the data root, keyed by everything that changes the train labels (the
+  train info file's size and mtime included, so a regenerated dataset gets a new prior)."""
+  from vggt_occ_jax.data import pipeline  # local: see split_labels
+  info = pipeline.info_path(data_cfg, "train")
+  stat = os.stat(info) if os.path.exists(info) else None
+  key = json.dumps(dict(info=info, stat=stat and [stat.st_size, stat.st_mtime_ns], grid=list(data_cfg.grid_size),
                         pc_range=[float(v) for v in data_cfg.pc_range],
                         synthetic=data_cfg.synthetic.to_dict() if data_cfg.kind == "synthetic" else None),
                    sort_keys=True, default=str)
@@ -81,6 +83,7 @@ def class_prior(data_cfg: ml_collections.ConfigDict, *, progress: bool = True) -
   counts = label_counts(split_labels(data_cfg, "train", progress=progress, desc="prior[train]"),
                         grid_size=tuple(data_cfg.grid_size))
   prior = prior_from_counts(counts)
+  path = _cache_path(data_cfg)  # again: reading the split may have generated the (synthetic) dataset
   os.makedirs(data_cfg.root, exist_ok=True)
   tmp = path + ".tmp.npz"
   np.savez_compressed(tmp, prior=prior, counts=counts.astype(np.int32))

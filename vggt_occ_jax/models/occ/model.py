@@ -38,7 +38,6 @@ def trainable_filter(model_cfg):
 class VGGTOcc(nnx.Module):
 
   def __init__(self, model_cfg, *, rngs: nnx.Rngs):
-    from vggt_occ_jax.models.vggt.dpt import DPTHead  # helper A2's module
     dtype = DTYPES[model_cfg.get('dtype', 'float32')]
     enc = model_cfg.encoder
     agg = aggregator_config(enc)
@@ -55,25 +54,42 @@ class VGGTOcc(nnx.Module):
     self.layers = tuple(enc.layers)
     self.frozen = bool(enc.get('frozen', True))
     self.num_cameras = int(model_cfg.get('num_cameras', 6))
-    neck = model_cfg.neck
-    self.neck = DPTHead(dim_in, features=neck.features, out_channels=tuple(neck.out_channels),
-                        intermediate_layer_idx=self.layers, dtype=dtype, rngs=rngs)
-    self.decoder = OccDecoder(model_cfg.head, feat_dim=neck.features, num_levels=4,
-                              num_classes=model_cfg.get('num_classes', 17), dtype=dtype, rngs=rngs)
+    self.neck = build_neck(model_cfg, dim_in, dtype=dtype, rngs=rngs)
+    self.decoder = build_decoder(model_cfg, dtype=dtype, rngs=rngs)
 
-  def features(self, images: jax.Array) -> list[jax.Array]:
-    """images [B,S,H,W,3] -> neck pyramid of the current time's cameras, 4 x [B,N,h_l,w_l,F], coarse to fine."""
+  def features(self, images: jax.Array) -> tuple[dict, int]:
+    """images [B,S,H,W,3] -> (tokens of the current time's cameras {layer: [B,N,P,D]}, patch_start_idx)."""
     tokens, patch_start_idx = self.encoder(images, layers=self.layers)
     tokens = [t[:, :self.num_cameras] for t in tokens]
     if self.frozen:
       tokens = [jax.lax.stop_gradient(t) for t in tokens]
-    return self.neck.pyramid(dict(zip(self.layers, tokens)), images.shape[2:4], patch_start_idx)
+    return dict(zip(self.layers, tokens)), patch_start_idx
 
   def __call__(self, images, intrinsics, lidar2cam, *, return_gates: bool = False) -> dict:
     n = self.num_cameras
     if images.shape[1] % n:
       raise ValueError(f'{images.shape[1]} frames is not a multiple of {n} cameras')
-    feats = self.features(images)
-    camera = PinholeCamera(intrinsics[:, :n].astype(jnp.float32), lidar2cam[:, :n].astype(jnp.float32),
-                           image_hw=tuple(images.shape[2:4]))
-    return self.decoder(feats, camera, return_gates=return_gates)
+    tokens, patch_start_idx = self.features(images)
+    return run_head(self.neck, self.decoder, tokens, patch_start_idx, tuple(images.shape[2:4]),
+                    intrinsics[:, :n], lidar2cam[:, :n], return_gates=return_gates)
+
+
+def build_neck(model_cfg, dim_in: int, *, dtype, rngs: nnx.Rngs):
+  """The DPT neck (VGGT DPTHead layout, so depth_head weights load) over ``model.encoder.layers``."""
+  from vggt_occ_jax.models.vggt.dpt import DPTHead  # helper A2's module
+  neck = model_cfg.neck
+  return DPTHead(dim_in, features=neck.features, out_channels=tuple(neck.out_channels),
+                 intermediate_layer_idx=tuple(model_cfg.encoder.layers), dtype=dtype, rngs=rngs)
+
+
+def build_decoder(model_cfg, *, dtype, rngs: nnx.Rngs) -> OccDecoder:
+  return OccDecoder(model_cfg.head, feat_dim=model_cfg.neck.features, num_levels=4,
+                    num_classes=model_cfg.get('num_classes', 17), dtype=dtype, rngs=rngs)
+
+
+def run_head(neck, decoder, tokens, patch_start_idx: int, image_hw, intrinsics, lidar2cam, *,
+             return_gates: bool = False) -> dict:
+  """Neck pyramid + decoder from encoder tokens {layer: [B,N,P,D]} of N cameras with K / lidar2cam [B,N,...]."""
+  feats = neck.pyramid(tokens, image_hw, patch_start_idx)
+  camera = PinholeCamera(intrinsics.astype(jnp.float32), lidar2cam.astype(jnp.float32), image_hw=tuple(image_hw))
+  return decoder(feats, camera, return_gates=return_gates)
