@@ -72,10 +72,10 @@ def test_dino_intermediates_match_debug(case):
 def test_layer_selection_with_remat(first_case):
   d, _, images, _, (outs, _) = first_case
   model = load_aggregator(d / "weights.safetensors", d / "config.json", remat=True)
-  picked, _ = _forward(model, images, (-1, 0))
+  picked, _ = _forward(model, images, (-1, 0, -1))
   # remat only changes what the backward pass stores; the forward may fuse differently (fp32 ulps).
-  np.testing.assert_allclose(np.asarray(picked[0]), outs[-1], rtol=0, atol=1e-6)
-  np.testing.assert_allclose(np.asarray(picked[1]), outs[0], rtol=0, atol=1e-6)
+  for got, want in zip(picked, (outs[-1], outs[0], outs[-1])):
+    np.testing.assert_allclose(np.asarray(got), want, rtol=0, atol=1e-6)
 
 
 def test_bfloat16_forward_close(first_case):

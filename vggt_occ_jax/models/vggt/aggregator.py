@@ -74,7 +74,8 @@ class Aggregator(nnx.Module):
     shape = {"frame": (b * s, n_tok, c), "global": (b, s * n_tok, c)}
 
     k = cfg.aa_block_size
-    keep = resolve_layers(layers, cfg.depth)
+    wanted = resolve_layers(layers, cfg.depth)
+    keep = tuple(dict.fromkeys(wanted))  # unique, in order
     apply_f, params_f = layers_lib.unstack(self.frame_blocks, self.remat)
     apply_g, params_g = layers_lib.unstack(self.global_blocks, self.remat)
     apply = {"frame": apply_f, "global": apply_g}
@@ -97,4 +98,4 @@ class Aggregator(nnx.Module):
 
     groups = max(keep) // k + 1 if keep else 0  # later groups feed no requested layer
     (_, buf), _ = jax.lax.scan(body, (x, buf), jnp.arange(groups))
-    return [buf[i] for i in range(len(keep))], cfg.patch_start_idx
+    return [buf[keep.index(i)] for i in wanted], cfg.patch_start_idx

@@ -117,6 +117,7 @@ class DinoEncoder(nnx.Module):
   def __call__(self, images: jax.Array, layers: Sequence[int] | None = None) -> tuple[list[jax.Array], int]:
     """images [B,S,H,W,3] in [0,1] -> (list of [B,S,1+R+hp*wp,C], patch_start_idx = 1 + R)."""
     b, s, h, w, _ = images.shape
-    keep = resolve_layers(layers, self.cfg.dino_depth)
+    wanted = resolve_layers(layers, self.cfg.dino_depth)
+    keep = tuple(dict.fromkeys(wanted))  # unique, in order
     _, kept = self.patch_embed(normalize_images(images).reshape(b * s, h, w, 3), keep)
-    return [k.reshape(b, s, *k.shape[1:]) for k in kept], 1 + self.cfg.num_register_tokens
+    return [kept[keep.index(i)].reshape(b, s, *kept.shape[2:]) for i in wanted], 1 + self.cfg.num_register_tokens

@@ -127,7 +127,10 @@ def keep_buffer(depth: int, keep: Sequence[int], like: jax.ShapeDtypeStruct):
 
   slot[i] is block i's position in `keep`, or len(keep) (a scratch slot) when block i is not kept, so one
   scan body writes every step with `dynamic_update_index_in_dim` and only the kept layers stay alive.
+  `keep` must be unique.
   """
+  if len(set(keep)) != len(keep):
+    raise ValueError(f"duplicate layers in {tuple(keep)}")
   table = [len(keep)] * depth
   for pos, i in enumerate(keep):
     table[i] = pos
