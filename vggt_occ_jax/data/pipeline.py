@@ -23,12 +23,12 @@ from vggt_occ_jax.data import augment, surroundocc
 
 
 def info_path(data_cfg, split) -> str:
-  """The info .pkl of `split`: a bare file name lives in data.root, a path is taken as it is; synthetic data
-  always keeps its infos in data.root (where `synthetic.generate_dataset` writes them)."""
+  """The info .pkl of `split`: a path that exists is taken as it is, otherwise its file name in data.root;
+  synthetic data always keeps its infos in data.root (where `synthetic.generate_dataset` writes them)."""
   path = data_cfg.train_info if split == 'train' else data_cfg.val_info
-  if data_cfg.kind == 'synthetic' or not os.path.dirname(path):
-    return os.path.join(data_cfg.root, os.path.basename(path))
-  return path
+  if data_cfg.kind != 'synthetic' and os.path.dirname(path) and os.path.exists(path):
+    return path
+  return os.path.join(data_cfg.root, os.path.basename(path))
 
 
 def make_source(data_cfg, split) -> surroundocc.SurroundOccSource:

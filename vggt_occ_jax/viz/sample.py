@@ -2,6 +2,8 @@
 
   python -m vggt_occ_jax.viz.sample --root data/synthetic_tiny --index 0 --out sample.png
   python -m vggt_occ_jax.viz.sample --config configs/synthetic_tiny.py --split val --index 3 --out x.png
+  python -m vggt_occ_jax.viz.sample --config configs/surroundocc_nuscenes.py --root ../shared/fixtures/nuscenes_demo \
+      --split val --no-labels --augment --out demo.png
 """
 
 import argparse
@@ -41,11 +43,13 @@ def main(argv=None):
   parser.add_argument('--split', default='train', choices=('train', 'val'))
   parser.add_argument('--index', type=int, default=0)
   parser.add_argument('--augment', action='store_true', help='show the training augmentation (seed 0)')
+  parser.add_argument('--no-labels', action='store_true', help='images only (e.g. a root without GT)')
   parser.add_argument('--out', default='sample.png')
   args = parser.parse_args(argv)
   cfg = _data_cfg(args.config)
   if args.root:
     cfg.root = args.root
+  cfg.with_labels = not args.no_labels
   source = pipeline.make_source(cfg, args.split)
   sample = source.load(args.index)
   if args.augment:
