@@ -1,5 +1,6 @@
 """Checkpoint formats: .safetensors, .pt (plain and {"model": ...}), converted orbax DIR; the verify CLI."""
 
+import json
 import os
 import subprocess
 import sys
@@ -7,13 +8,14 @@ import sys
 import numpy as np
 import pytest
 import torch
-from conftest import REPO_ROOT, fixture_params, vggt_aggregator_dirs
+from conftest import REPO_ROOT, fixture_params, vggt_aggregator_dirs, vggt_fixture_dirs
 from flax import nnx
-from safetensors.numpy import load_file
+from safetensors.numpy import load_file, save_file
 
+from vggt_occ_jax.models.vggt import dpt
 from vggt_occ_jax.models.vggt.config import AggregatorConfig
 from vggt_occ_jax.models.vggt.dinov2 import DinoEncoder, DinoViT
-from weights_convert import convert_checkpoint, load_aggregator, load_into, verify
+from weights_convert import convert_checkpoint, core, load_aggregator, load_into, verify
 
 FIXTURES = fixture_params(vggt_aggregator_dirs())
 
@@ -79,3 +81,30 @@ def test_verify_fails_outside_tolerance(capsys):
           "--inputs", str(fixture / "inputs.npz"), "--reference", str(fixture / "outputs.npz"), "--atol", "1e-12"]
   assert verify.main(argv) == 1
   assert capsys.readouterr().out.strip().splitlines()[-1].startswith("max_abs_err=")
+
+
+def _dpt_dirs():
+  return [d for d in vggt_fixture_dirs() if "heads" in json.loads((d / "config.json").read_text())]
+
+
+@pytest.mark.parametrize("dpt_dir", fixture_params(_dpt_dirs()))
+def test_heads_convert_with_the_aggregator(dpt_dir, tmp_path):
+  """A checkpoint with aggregator + DPT heads -> one converted DIR; each head loads back unchanged."""
+  heads = json.loads((dpt_dir / "config.json").read_text())["heads"]
+  dim_in = {kw["dim_in"] for kw in heads.values()}
+  agg = next((d for d in vggt_aggregator_dirs()
+              if {2 * AggregatorConfig.from_json(d / "config.json").embed_dim} == dim_in), None)
+  if agg is None:
+    pytest.skip(f"no aggregator fixture with 2C in {dim_in}")
+  names = [h for h in heads if h in core.HEADS]
+  merged = {**load_file(agg / "weights.safetensors"), **load_file(dpt_dir / "weights.safetensors")}
+  save_file({k: v for k, v in merged.items() if k.split(".")[0] in ("aggregator", *{n.split(".")[0] for n in names})},
+            tmp_path / "vggt.safetensors")
+  out = convert_checkpoint(tmp_path / "vggt.safetensors", tmp_path / "conv", config=agg / "config.json",
+                           heads=names, head_kwargs=heads)
+  for name in names:
+    kw = {k: v for k, v in heads[name].items() if k != "dim_in"}
+    make = lambda: dpt.DPTHead(heads[name]["dim_in"], **kw, rngs=nnx.Rngs(0))
+    from_dir = load_into(nnx.eval_shape(make), out, prefix=name + ".")
+    from_file = load_into(nnx.eval_shape(make), dpt_dir / "weights.safetensors", prefix=name + ".")
+    _assert_same_params(from_dir, from_file)

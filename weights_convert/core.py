@@ -94,6 +94,13 @@ def build_head(name: str, cfg: AggregatorConfig, *, dtype=jnp.float32, rngs: nnx
   return dpt.DPTHead(2 * cfg.embed_dim, **(HEADS[name] if kwargs is None else kwargs), dtype=dtype, rngs=rngs)
 
 
+def component(name: str, cfg: AggregatorConfig, head_kwargs: Mapping[str, Mapping] | None = None):
+  """Constructor rngs -> module of a checkpoint component ("aggregator" or a DPT head name)."""
+  if name == AGGREGATOR:
+    return lambda r: Aggregator(cfg, rngs=r)
+  return lambda r: build_head(name, cfg, rngs=r, kwargs=(head_kwargs or {}).get(name))
+
+
 def abstract(make):
   """nnx.eval_shape of a module constructor: shapes only, no parameter memory."""
   return nnx.eval_shape(lambda: make(nnx.Rngs(0)))
@@ -109,9 +116,7 @@ def check_keys(shapes: Mapping[str, Sequence[int]], config: AggregatorConfig | N
   "skipped" (the count of deliberately skipped tensors).
   """
   cfg = config or AggregatorConfig.from_shapes(shapes)
-  components = {AGGREGATOR: lambda r: Aggregator(cfg, rngs=r)}
-  kwargs = head_kwargs or {}
-  components.update({h: (lambda r, h=h: build_head(h, cfg, rngs=r, kwargs=kwargs.get(h))) for h in heads})
+  components = {name: component(name, cfg, head_kwargs) for name in (AGGREGATOR, *heads)}
   missing, unexpected, misshaped, counts = [], [], [], {}
   for name, make in components.items():
     prefix = name + "."
@@ -153,8 +158,7 @@ def convert_checkpoint(checkpoint, output, *, config=None, heads: Sequence[str] 
   output.mkdir(parents=True, exist_ok=True)
   ckptr = ocp.StandardCheckpointer()
   for name in (AGGREGATOR, *heads):  # one component in memory at a time
-    module = abstract(lambda r: Aggregator(cfg, rngs=r) if name == AGGREGATOR else
-                      build_head(name, cfg, rngs=r, kwargs=head_kwargs[name]))
+    module = abstract(component(name, cfg, head_kwargs))
     tensors = _strip(io.read_state_dict(checkpoint, name + "."), name + ".")
     arrays = keymap.apply_rules(tensors, rules_for(module), param_shapes(module))
     del tensors
@@ -253,19 +257,19 @@ def load_into(model_or_state, checkpoint, prefix: str = "aggregator.", *, strict
 
 def _restore_sub(module, directory, prefix: str, strict: bool):
   """Params of `module` from component/sub-path `prefix` of a converted DIR."""
-  name, *sub = [p for p in prefix.split(".") if p]
   meta = json.loads((pathlib.Path(directory) / CONFIG_FILE).read_text())
-  if name not in (AGGREGATOR, *meta["heads"]):
-    raise FileNotFoundError(f"{directory} has no component {name!r} (converted: {[AGGREGATOR, *meta['heads']]})")
-  sub = keymap.parse_path(".".join(sub)) if sub else ()
+  names = (AGGREGATOR, *meta["heads"])
+  name = max((n for n in names if (prefix + ".").startswith(n + ".")), key=len, default=None)
+  if name is None:
+    raise FileNotFoundError(f"{directory} has no component for prefix {prefix!r} (converted: {list(names)})")
+  rest = prefix[len(name):].strip(".")
+  sub = keymap.parse_path(rest) if rest else ()
   dino = isinstance(module, (DinoViT, DinoEncoder))
   if dino and name == AGGREGATOR and not sub:
     sub = ("patch_embed",)  # an aggregator's prefix: its ViT
   want = param_shapes(module)
   cfg = AggregatorConfig.from_dict(meta[AGGREGATOR])
-  make = (lambda r: Aggregator(cfg, rngs=r)) if name == AGGREGATOR else (
-    lambda r: build_head(name, cfg, rngs=r, kwargs=meta["heads"][name]))
-  full = param_shapes(abstract(make))
+  full = param_shapes(abstract(component(name, cfg, meta["heads"])))
   stored = restore_component(directory, name, full)
   stored = {p[len(sub):]: a for p, a in stored.items() if p[:len(sub)] == sub}
   if isinstance(module, DinoEncoder):
