@@ -38,8 +38,11 @@ def test_pt_plain_and_wrapped_load_like_safetensors(fixture, tmp_path):
   sd = {k: torch.from_numpy(v) for k, v in load_file(fixture / "weights.safetensors").items()}
   torch.save(sd, tmp_path / "plain.pt")
   torch.save({"model": sd, "optimizer": {"state": {}}, "epoch": 3}, tmp_path / "train.pt")
-  for name in ("plain.pt", "train.pt"):
-    _assert_same_params(load_aggregator(tmp_path / name, cfg), ref)
+  paths = [tmp_path / "plain.pt", tmp_path / "train.pt"]
+  if (fixture / "weights.pt").exists():  # the fixture's own .pt, where it ships one
+    paths.append(fixture / "weights.pt")
+  for path in paths:
+    _assert_same_params(load_aggregator(path, cfg), ref)
 
 
 @pytest.mark.parametrize("fixture", FIXTURES)

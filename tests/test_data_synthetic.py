@@ -77,7 +77,7 @@ def test_round_trip_labels_and_projections(dataset):
     scene = synthetic.make_scene(synthetic.scene_rng(cfg.synthetic.seed, 'train', scene_id), frames)
     origin = scene.ego_path[f]
     np.testing.assert_array_equal(sample['occ'], synthetic.voxelize(scene, cfg.grid_size, cfg.pc_range, origin))
-    lidar2world = rig.pose(np.eye(3), (*origin, 0.0))
+    lidar2world = rig.pose(np.eye(3), origin)
     for c in range(6):
       _, label, depth = synthetic.render(scene, k[c], lidar2world @ cam2lidar[c], hw, flat=True)
       v, u = np.nonzero(np.isfinite(depth) & (label > 0))
@@ -109,7 +109,7 @@ def test_temporal_previous_keyframe(dataset):
   np.testing.assert_array_equal(second['images'][6:], first['images'][:6])
   # A world point seen from frame 0's cameras through frame 1's LiDAR frame: same pixel.
   scene = synthetic.make_scene(synthetic.scene_rng(cfg.synthetic.seed, 'train', 0), 2)
-  shift = np.append(scene.ego_path[1] - scene.ego_path[0], 0.0)
+  shift = scene.ego_path[1] - scene.ego_path[0]
   pts = np.random.default_rng(0).uniform(-20, 20, (100, 3))
   for c in range(6):
     for s, p in ((first, pts), (second, pts - shift)):

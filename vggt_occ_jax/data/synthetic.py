@@ -1,12 +1,14 @@
 """Procedural street scenes written in the SurroundOcc-nuScenes layout, so the real loader reads them unchanged.
 
-A scene lives in a world frame equal to the LiDAR frame of its first keyframe (+x right, +y forward, +z up,
-ground plane at z = -1.84 m, the LiDAR height of the nuScenes rig). It holds a main road at a random angle
+A scene lives in a world frame equal to the LiDAR frame of its first keyframe (+x right, +y forward, +z up).
+The ground is a plane through z = -1.84 m under the ego (the LiDAR height of the nuScenes rig) with a random
+slope of up to 2.5 deg, so the ground voxel layer varies per scene. It holds a main road at a random angle
 (+-35 deg from +y) and lateral offset, sidewalks, an optional cross road, roadside zones (buildings, park,
 parking, construction site) in random order, and objects of every class with typical sizes and places: cars,
 trucks (some pulling trailers), buses and motorcycles in lanes, bicycles at the kerb, pedestrians on sidewalks,
 barrier rows and cone rows at road works, construction vehicles on sites, poles and buildings (manmade), trees,
-bushes and hedges (vegetation). Each keyframe moves the ego 3-8 m along the road.
+bushes and hedges (vegetation). Each keyframe moves the ego 3-8 m along the road (following the ground's
+height; the LiDAR stays level).
 
 The six cameras of the real nuScenes rig (`rig.py`, intrinsics scaled to data.image_size) are rendered by
 ray casting boxes and ellipsoids with a z-buffer (each primitive only tests the pixels inside its projected
@@ -91,7 +93,12 @@ class Scene:
   cross: Road | None
   zone_bounds: tuple  # per side (-t, +t): [Z+1] s boundaries
   zone_kind: tuple  # per side: [Z] indices into _ZONES
-  ego_path: np.ndarray  # [F,2] ego (LiDAR) position per keyframe
+  ego_path: np.ndarray  # [F,3] LiDAR origin per keyframe
+  slope: np.ndarray  # [2] ground height gradient dz/dx, dz/dy
+
+  def ground_z(self, xy) -> np.ndarray:
+    """Ground height [N] under world points xy [N,2]."""
+    return GROUND_Z + np.asarray(xy) @ self.slope
 
   def ground_class(self, xy) -> np.ndarray:
     """Flat class [N] under world points xy [N,2]."""
@@ -134,13 +141,17 @@ def _overlap(a, placed, margin):
 class _Builder:
   """Collects primitives, rejecting objects whose footprint overlaps an earlier one."""
 
-  def __init__(self, rng, ego_path):
-    self.rng, self.prims, self.footprints = rng, [], []
-    for x, y in ego_path:  # keep the ego vehicle's own footprint free
+  def __init__(self, rng, ego_path, slope):
+    self.rng, self.slope, self.prims, self.footprints = rng, slope, [], []
+    for x, y, _ in ego_path:  # keep the ego vehicle's own footprint free
       self.footprints.append((x, y, 1.2, 2.8, math.pi / 2))
 
-  def add(self, label, xy, half, yaw, *, z0=GROUND_Z, ellipsoid=False, colour=None, solid=True, margin=0.3):
-    """Adds a primitive standing on z0 (or centred at z0 + half[2] for ellipsoids); False if it collides."""
+  def ground(self, xy) -> float:
+    return GROUND_Z + float(np.dot(xy, self.slope))
+
+  def add(self, label, xy, half, yaw, *, z0=None, ellipsoid=False, colour=None, solid=True, margin=0.3):
+    """Adds a primitive with its bottom at z0 (default: the ground there); False if it collides."""
+    z0 = self.ground(xy) if z0 is None else z0
     fp = (xy[0], xy[1], half[0], half[1], yaw)
     if solid and _overlap(fp, self.footprints, margin):
       return False
@@ -182,9 +193,12 @@ def make_scene(rng: np.random.Generator, num_frames: int = 1) -> Scene:
   width = rng.uniform(7.0, 14.0)
   ego_t = rng.uniform(-(width / 2 - 1.8), width / 2 - 1.8)
   road = Road(p0=-ego_t * np.array([u[1], -u[0]]), u=u, width=width, sidewalk=tuple(rng.uniform(2.0, 4.5, 2)))
+  tilt, tilt_dir = np.deg2rad(rng.uniform(0, 1.0)), rng.uniform(0, 2 * np.pi)
+  slope = np.tan(tilt) * np.array([np.cos(tilt_dir), np.sin(tilt_dir)])
   steps = np.concatenate([[0.0], np.cumsum(rng.uniform(3.0, 8.0, num_frames - 1))])
-  ego_path = steps[:, None] * u
-  b = _Builder(rng, ego_path)
+  ego_xy = steps[:, None] * u
+  ego_path = np.concatenate([ego_xy, (ego_xy @ slope)[:, None]], 1)
+  b = _Builder(rng, ego_path, slope)
   cross = None
   if rng.random() < 0.5:
     a = psi + np.pi / 2 + np.deg2rad(rng.uniform(-20, 20))
@@ -258,7 +272,7 @@ def make_scene(rng: np.random.Generator, num_frames: int = 1) -> Scene:
       if min(abs(lo), abs(hi)) > 65:
         continue
       _fill_zone(b, rng, road, _ZONES[kind], lo, hi, side, inner, off_cross)
-  return b.scene(road=road, cross=cross, zone_bounds=bounds, zone_kind=kinds, ego_path=ego_path)
+  return b.scene(road=road, cross=cross, zone_bounds=bounds, zone_kind=kinds, ego_path=ego_path, slope=slope)
 
 
 def _jitter(rng, half, rel=0.08):
@@ -269,7 +283,7 @@ def _tree(b, rng, xy, small=False):
   h = rng.uniform(2.0, 3.5) if small else rng.uniform(2.5, 5.0)
   r = rng.uniform(1.0, 1.8) if small else rng.uniform(1.5, 3.2)
   if b.add(VEGETATION, xy, (0.2, 0.2, h / 2), 0.0, colour=(0.4, 0.28, 0.15)):
-    b.add(VEGETATION, xy, (r, r, r * rng.uniform(0.7, 1.0)), 0.0, z0=GROUND_Z + h - 0.4 * r, ellipsoid=True,
+    b.add(VEGETATION, xy, (r, r, r * rng.uniform(0.7, 1.0)), 0.0, z0=b.ground(xy) + h - 0.4 * r, ellipsoid=True,
           solid=False)
 
 
@@ -304,7 +318,7 @@ def _fill_zone(b, rng, road, kind, lo, hi, side, inner, off_cross):
           _tree(b, rng, xy)
         else:
           r = rng.uniform(0.6, 1.5)
-          b.add(VEGETATION, xy, (r, r, r * 0.6), 0.0, ellipsoid=True, z0=GROUND_Z - 0.2 * r)
+          b.add(VEGETATION, xy, (r, r, r * 0.6), 0.0, ellipsoid=True, z0=b.ground(xy) - 0.2 * r)
   elif kind == 'parking':
     for s in np.arange(lo + 2, hi - 2, 2.8):
       if rng.random() < 0.6:
@@ -339,18 +353,18 @@ def _fill_zone(b, rng, road, kind, lo, hi, side, inner, off_cross):
 # ------------------------------------------------------------------------------------------------ labels
 
 
-def voxelize(scene: Scene, grid_size, pc_range, origin=(0.0, 0.0)) -> np.ndarray:
-  """uint8 [X,Y,Z] labels of the scene in the LiDAR frame at world position `origin` (xy)."""
+def voxelize(scene: Scene, grid_size, pc_range, origin=(0.0, 0.0, 0.0)) -> np.ndarray:
+  """uint8 [X,Y,Z] labels of the scene in the (level) LiDAR frame at world position `origin` [3]."""
   gs = np.asarray(grid_size)
   lo, hi = np.asarray(pc_range[:3], np.float64), np.asarray(pc_range[3:], np.float64)
   vs = (hi - lo) / gs
-  origin = np.array([origin[0], origin[1], 0.0])
+  origin = np.asarray(origin, np.float64)
   out = np.zeros(grid_size, np.uint8)
-  kg = int(np.floor((GROUND_Z - lo[2]) / vs[2]))
-  if 0 <= kg < gs[2]:
-    ii, jj = np.meshgrid(np.arange(gs[0]), np.arange(gs[1]), indexing='ij')
-    xy = np.stack([lo[0] + (ii + 0.5) * vs[0], lo[1] + (jj + 0.5) * vs[1]], -1).reshape(-1, 2) + origin[:2]
-    out[:, :, kg] = scene.ground_class(xy).reshape(gs[0], gs[1])
+  ii, jj = np.meshgrid(np.arange(gs[0]), np.arange(gs[1]), indexing='ij')
+  xy = np.stack([lo[0] + (ii + 0.5) * vs[0], lo[1] + (jj + 0.5) * vs[1]], -1).reshape(-1, 2) + origin[:2]
+  kg = np.floor((scene.ground_z(xy) - origin[2] - lo[2]) / vs[2]).astype(np.int64)  # ground layer per column
+  ok = (kg >= 0) & (kg < gs[2])
+  out[ii.ravel()[ok], jj.ravel()[ok], kg[ok]] = scene.ground_class(xy[ok])
   rank = {c: i for i, c in enumerate(_PRIORITY)}
   for p in sorted(range(len(scene.label)), key=lambda p: rank[scene.label[p]]):
     c = scene.centre[p] - origin
@@ -462,10 +476,13 @@ def cast(scene, k, cam2world, hw):
   depth = np.full(h * w, np.inf)
   prim = np.full(h * w, -1, np.int64)
   normal = np.zeros((h * w, 3))
+  sx, sy = scene.slope
+  denom = d[:, 2] - sx * d[:, 0] - sy * d[:, 1]  # the plane z = ground_z(x, y)
   with np.errstate(divide='ignore', invalid='ignore'):
-    tg = (GROUND_Z - o[2]) / d[:, 2]
-  ground = (d[:, 2] < 0) & (tg > 0)
-  depth[ground], prim[ground], normal[ground] = tg[ground], -2, (0, 0, 1)
+    tg = (scene.ground_z(o[None, :2])[0] - o[2]) / denom
+  ground = (denom < 0) & (tg > 0)
+  depth[ground], prim[ground] = tg[ground], -2
+  normal[ground] = np.array([-sx, -sy, 1.0]) / np.sqrt(1 + sx * sx + sy * sy)
   world2cam = np.linalg.inv(cam2world)
   depth, prim, normal = depth.reshape(h, w), prim.reshape(h, w), normal.reshape(h, w, 3)
   d = d.reshape(h, w, 3)
@@ -559,7 +576,7 @@ def _decals(scene, prim, label, x, loc, colour):
   building = obj & (label == MANMADE) & (scene.half[np.maximum(prim, 0)][..., 2] > 2.0)
   along = np.where(np.abs(lx) > 0.999, ly * scene.half[np.maximum(prim, 0)][..., 1],
                    lx * scene.half[np.maximum(prim, 0)][..., 0])
-  zz = x[..., 2] - GROUND_Z
+  zz = x[..., 2] - scene.ground_z(x[..., :2].reshape(-1, 2)).reshape(label.shape)
   win = (np.modf(np.abs(along) / 3.2)[0] > 0.25) & (np.modf(zz / 3.0)[0] > 0.35) & (zz > 1.0)
   colour[building & win & (lz < 0.999)] = glass + 0.1
   ground = prim == -2
@@ -607,7 +624,7 @@ def _scene_samples(args):
   infos = []
   for f in range(frames):
     origin = scene.ego_path[f]
-    lidar2world = rig.pose(np.eye(3), (origin[0], origin[1], 0.0))
+    lidar2world = rig.pose(np.eye(3), origin)
     ego2global = world2global @ lidar2world @ np.linalg.inv(lidar2ego)
     name = f'synthetic-{tokens[f]}'
     occ_rel = f'nuscenes_occ/samples/{name}__LIDAR_TOP.pcd.bin.npy'
