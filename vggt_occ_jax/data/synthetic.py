@@ -2,7 +2,7 @@
 
 A scene lives in a world frame equal to the LiDAR frame of its first keyframe (+x right, +y forward, +z up).
 The ground is a plane through z = -1.84 m under the ego (the LiDAR height of the nuScenes rig) with a random
-slope of up to 2.5 deg, so the ground voxel layer varies per scene. It holds a main road at a random angle
+slope of up to data.synthetic.max_slope_deg (default 1 deg), so the ground voxel layer varies per scene. It holds a main road at a random angle
 (+-35 deg from +y) and lateral offset, sidewalks, an optional cross road, roadside zones (buildings, park,
 parking, construction site) in random order, and objects of every class with typical sizes and places: cars,
 trucks (some pulling trailers), buses and motorcycles in lanes, bicycles at the kerb, pedestrians on sidewalks,
@@ -186,14 +186,14 @@ def _zones(rng):
   return tuple(bounds), tuple(np.array(k) for k in kinds)
 
 
-def make_scene(rng: np.random.Generator, num_frames: int = 1) -> Scene:
+def make_scene(rng: np.random.Generator, num_frames: int = 1, max_slope_deg: float = 1.0) -> Scene:
   """A random street scene with `num_frames` ego positions (see the module docstring)."""
   psi = np.deg2rad(rng.uniform(-35, 35))
   u = np.array([-np.sin(psi), np.cos(psi)])
   width = rng.uniform(7.0, 14.0)
   ego_t = rng.uniform(-(width / 2 - 1.8), width / 2 - 1.8)
   road = Road(p0=-ego_t * np.array([u[1], -u[0]]), u=u, width=width, sidewalk=tuple(rng.uniform(2.0, 4.5, 2)))
-  tilt, tilt_dir = np.deg2rad(rng.uniform(0, 1.0)), rng.uniform(0, 2 * np.pi)
+  tilt, tilt_dir = np.deg2rad(rng.uniform(0, max_slope_deg)), rng.uniform(0, 2 * np.pi)
   slope = np.tan(tilt) * np.array([np.cos(tilt_dir), np.sin(tilt_dir)])
   steps = np.concatenate([[0.0], np.cumsum(rng.uniform(3.0, 8.0, num_frames - 1))])
   ego_xy = steps[:, None] * u
@@ -615,7 +615,7 @@ def _scene_samples(args):
   syn = cfg['synthetic']
   rng = scene_rng(syn['seed'], split, scene_id)
   frames = syn['frames_per_scene']
-  scene = make_scene(rng, frames)
+  scene = make_scene(rng, frames, syn['max_slope_deg'])
   hw = tuple(cfg['image_size'])
   k, cam2lidar, lidar2ego = _cameras(hw)
   yaw0 = rng.uniform(-np.pi, np.pi)
@@ -673,6 +673,7 @@ def _plain(data_cfg) -> dict:
               pc_range=tuple(float(v) for v in data_cfg.pc_range),
               synthetic=dict(num_train=int(syn.num_train), num_val=int(syn.num_val), seed=int(syn.seed),
                              frames_per_scene=int(syn.get('frames_per_scene', 2)),
+                             max_slope_deg=float(syn.get('max_slope_deg', 1.0)),
                              jpeg_quality=int(syn.get('jpeg_quality', 95))))
 
 
