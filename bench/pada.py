@@ -106,18 +106,25 @@ def sigma_bench(queries, runs):
   """sigma_min by SVD vs closed form on the Jacobians at p_ref of every query in every camera."""
   import jax
   import jax.numpy as jnp
+  import numpy as np
 
   from vggt_occ_jax.geometry.jacobian import projection_jacobian, sigma_min, sigma_min_svd
 
   _, _, _, ref, _, cam = _setup(queries, "fp32")
-  jac = jax.jit(lambda r: projection_jacobian(cam, r[:, None]))(ref).reshape(-1, 2, 3)
-  jac = jax.block_until_ready(jac)
+  jac, (_, _, seen) = jax.jit(lambda r: projection_jacobian(cam, r[:, None], with_projection=True))(ref)
+  jac, seen = jac.reshape(-1, 2, 3), seen.reshape(-1)
   closed = _timeit(sigma_min, (jac,), runs)
   svd = _timeit(sigma_min_svd, (jac,), runs)
   a, b = jax.jit(sigma_min)(jac), jax.jit(sigma_min_svd)(jac)
-  rel = jnp.abs(a - b) / jnp.maximum(jnp.abs(b), 1e-30)
-  return dict(num_jacobians=int(jac.shape[0]), closed_form=closed, svd=svd,
-              speedup=round(svd["median_s"] / closed["median_s"], 1), max_rel_diff=float(jnp.max(rel)))
+  with jax.enable_x64(True):
+    exact = np.asarray(jax.jit(sigma_min_svd)(jnp.asarray(np.asarray(jac), jnp.float64)))
+  rel = lambda x, y: np.abs(np.asarray(x, np.float64) - y) / np.maximum(np.abs(y), 1e-30)
+  diff = rel(a, np.asarray(b, np.float64))
+  seen = np.asarray(seen)
+  return dict(num_jacobians=int(jac.shape[0]), points="p_ref of every query in every camera (seen or not)",
+              closed_form=closed, svd=svd, speedup=round(svd["median_s"] / closed["median_s"], 1),
+              max_rel_diff=float(diff.max()), max_rel_diff_seen=float(diff[seen].max()),
+              max_rel_err_vs_f64_closed=float(rel(a, exact).max()), max_rel_err_vs_f64_svd=float(rel(b, exact).max()))
 
 
 def _run_child(args, *extra):

@@ -3,6 +3,8 @@
 J = d(u/W, v/H) / d(X, Y, Z) of the LiDAR-frame point, [..., 2, 3], for any camera model with ``project``.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -38,16 +40,17 @@ def sigma_min(jac: jax.Array) -> jax.Array:
   (sigma_min(J) = s sigma_min(J / s) for any s > 0, so s carries no gradient).
   Returns 0 for J = 0; finite derivatives everywhere.
   """
-  scale = jax.lax.stop_gradient(jnp.max(jnp.abs(jac), axis=(-2, -1)))
-  safe_scale = jnp.where(scale > 0, scale, jnp.ones_like(scale))
-  j = jac / safe_scale[..., None, None]
-  r1, r2 = j[..., 0, :], j[..., 1, :]
-  a = jnp.sum(r1 * r1, -1)
-  c = jnp.sum(r2 * r2, -1)
-  b = jnp.sum(r1 * r2, -1)
+  # Six component planes, all elementwise (tiny minor dims of 2 and 3 vectorise badly on CPU).
+  comps = [jac[..., i, k] for i in range(2) for k in range(3)]
+  scale = jax.lax.stop_gradient(functools.reduce(jnp.maximum, [jnp.abs(x) for x in comps]))
+  inv = 1 / jnp.where(scale > 0, scale, jnp.ones_like(scale))
+  x0, x1, x2, y0, y1, y2 = (x * inv for x in comps)
+  a = x0 * x0 + x1 * x1 + x2 * x2
+  c = y0 * y0 + y1 * y1 + y2 * y2
+  b = x0 * y0 + x1 * y1 + x2 * y2
   half = 0.5 * (a - c)
   lam_max = 0.5 * (a + c) + _safe_sqrt(half * half + b * b)
-  det = jnp.sum(jnp.square(jnp.cross(r1, r2)), -1)
+  det = jnp.square(x1 * y2 - x2 * y1) + jnp.square(x2 * y0 - x0 * y2) + jnp.square(x0 * y1 - x1 * y0)
   pos = lam_max > 0
   ratio = det / jnp.where(pos, lam_max, jnp.ones_like(lam_max))
   return scale * _safe_sqrt(jnp.where(pos, ratio, jnp.zeros_like(ratio)))
