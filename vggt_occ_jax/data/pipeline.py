@@ -73,6 +73,7 @@ def make_loader(data_cfg, split: str, *, seed: int, shuffle: bool, num_epochs=No
   augment_data = split == 'train' if augment_data is None else augment_data
   drop_remainder = split == 'train' if drop_remainder is None else drop_remainder
   source = make_source(data_cfg, split)
+  per_batch = data_cfg.batch_size // process_count
   shard = grain.sharding.ShardOptions(shard_index=process_index, shard_count=process_count, drop_remainder=True)
   sampler = grain.samplers.IndexSampler(len(source), shard_options=shard, shuffle=shuffle, num_epochs=num_epochs,
                                         seed=seed)
@@ -81,12 +82,15 @@ def make_loader(data_cfg, split: str, *, seed: int, shuffle: bool, num_epochs=No
     ops.append(DropSkipped())
   if augment_data and data_cfg.get('augment', None) is not None:
     ops.append(Augment(data_cfg.augment, data_cfg.pc_range))
-  ops.append(grain.transforms.Batch(batch_size=data_cfg.batch_size // process_count, drop_remainder=drop_remainder))
+  ops.append(grain.transforms.Batch(batch_size=per_batch, drop_remainder=drop_remainder))
   workers = data_cfg.num_workers if num_workers is None else num_workers
   if workers and not flags.FLAGS.is_parsed():  # grain's worker start reads absl flags (e.g. under pytest)
     flags.FLAGS.mark_as_parsed()
+  # grain's default read-ahead (16 threads, 500 records) would hold GBs of decoded paper-size samples.
+  read = grain.ReadOptions(num_threads=data_cfg.get('read_threads', 4),
+                           prefetch_buffer_size=data_cfg.get('read_prefetch', 2 * per_batch))
   return grain.DataLoader(data_source=source, sampler=sampler, operations=ops, worker_count=workers,
-                          shard_options=shard)
+                          shard_options=shard, read_options=read)
 
 
 def first_batch(data_cfg, split='val', **kw) -> dict:
