@@ -123,19 +123,15 @@ def _overlap(a, placed, margin):
   if not len(placed):
     return False
   p = np.asarray(placed)
-  axes = []
-  for yaw in (a[4], None):
-    c, s = (np.cos(yaw), np.sin(yaw)) if yaw is not None else (np.cos(p[:, 4]), np.sin(p[:, 4]))
-    axes += [np.stack(np.broadcast_arrays(c, s), -1), np.stack(np.broadcast_arrays(-s, c), -1)]
-  d = p[:, :2] - np.asarray(a[:2])
-  sep = np.zeros(len(p), bool)
-  ca, sa, cb, sb = np.cos(a[4]), np.sin(a[4]), np.cos(p[:, 4]), np.sin(p[:, 4])
-  for ax in axes:
-    ax = np.broadcast_to(ax, (len(p), 2))
-    ra = a[2] * np.abs(ax @ [ca, sa]) + a[3] * np.abs(ax @ [-sa, ca])
-    rb = p[:, 2] * np.abs(ax[:, 0] * cb + ax[:, 1] * sb) + p[:, 3] * np.abs(-ax[:, 0] * sb + ax[:, 1] * cb)
-    sep |= np.abs(np.sum(d * ax, -1)) > ra + rb + margin
-  return bool(np.any(~sep))
+  ua = np.array([[np.cos(a[4]), np.sin(a[4])], [-np.sin(a[4]), np.cos(a[4])]])  # [2,2] a's axes
+  cb, sb = np.cos(p[:, 4]), np.sin(p[:, 4])
+  ub = np.stack([np.stack([cb, sb], -1), np.stack([-sb, cb], -1)], 1)  # [M,2,2] the others' axes
+  axes = np.concatenate([np.broadcast_to(ua, ub.shape), ub], 1)  # [M,4,2] candidate separating axes
+  ra = a[2] * np.abs(axes @ ua[0]) + a[3] * np.abs(axes @ ua[1])  # [M,4] half extents projected
+  rb = (p[:, 2:3] * np.abs(np.einsum('mkc,mc->mk', axes, ub[:, 0])) +
+        p[:, 3:4] * np.abs(np.einsum('mkc,mc->mk', axes, ub[:, 1])))
+  dist = np.abs(np.einsum('mkc,mc->mk', axes, p[:, :2] - np.asarray(a[:2])))
+  return bool(np.any(~np.any(dist > ra + rb + margin, axis=1)))
 
 
 class _Builder:
