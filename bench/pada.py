@@ -59,6 +59,10 @@ def _timeit(fn, args, runs):
   compiled = jax.jit(fn).lower(*args).compile()
   compile_s = time.perf_counter() - t0
   mem = compiled.memory_analysis()
+  memory = dict(xla_temp_gib=round(mem.temp_size_in_bytes / 2**30, 3),
+                xla_args_gib=round(mem.argument_size_in_bytes / 2**30, 3)) if mem is not None else {}
+  if runs == 0:  # compile only: XLA's planned buffers
+    return dict(median_s=None, compile_s=round(compile_s, 2), **memory)
   jax.block_until_ready(compiled(*args))  # warm-up
   times = []
   for _ in range(runs):
@@ -66,8 +70,7 @@ def _timeit(fn, args, runs):
     jax.block_until_ready(compiled(*args))
     times.append(time.perf_counter() - t0)
   times.sort()
-  return dict(median_s=times[len(times) // 2], min_s=times[0], compile_s=round(compile_s, 2),
-              xla_temp_gib=round(mem.temp_size_in_bytes / 2**30, 3) if mem is not None else None)
+  return dict(median_s=times[len(times) // 2], min_s=times[0], compile_s=round(compile_s, 2), **memory)
 
 
 def worker(mode, dtype_name, queries, chunk, runs, stages=(True, True, True)):
@@ -140,7 +143,7 @@ def main():
   p = argparse.ArgumentParser()
   p.add_argument("--queries", type=int, default=80000)
   p.add_argument("--chunk", type=int, default=10000, help="query chunk (lax.map + remat); 0 = one pass")
-  p.add_argument("--runs", type=int, default=3)
+  p.add_argument("--runs", type=int, default=3, help="timed runs after one warm-up; 0 = compile only (memory)")
   p.add_argument("--child-timeout", type=int, default=900)
   p.add_argument("--breakdown", action="store_true", help="also time the stages' shares (5 more processes)")
   p.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
@@ -163,7 +166,8 @@ def main():
     print(json.dumps({key: result[key]}), file=sys.stderr, flush=True)  # progress, salvageable
     return result[key]
 
-  record("sigma_min", "sigma", "fp32")
+  if args.runs:
+    record("sigma_min", "sigma", "fp32")
   for dtype_name in ("fp32", "bf16"):
     for mode in ("fwd", "fwdbwd"):
       record(f"{dtype_name}_{mode}", mode, dtype_name)
