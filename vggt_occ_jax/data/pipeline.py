@@ -92,9 +92,3 @@ def make_loader(data_cfg, split: str, *, seed: int, shuffle: bool, num_epochs=No
   return grain.DataLoader(data_source=source, sampler=sampler, operations=ops, worker_count=workers,
                           shard_options=shard, read_options=read)
 
-
-def first_batch(data_cfg, split='val', **kw) -> dict:
-  """One batch (no shuffle, no augmentation, no workers): handy for tests and pictures."""
-  kw = dict(seed=0, shuffle=False, num_epochs=1, process_index=0, process_count=1, num_workers=0, **kw)
-  return next(iter(make_loader(data_cfg, split, **kw)))
-
