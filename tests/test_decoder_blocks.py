@@ -72,7 +72,7 @@ def test_scale_grids():
 
 
 def test_conv_only_decoder_shapes_grads():
-  dec = OccDecoder(_conv_only_cfg(), feat_dim=4, num_levels=1, rngs=nnx.Rngs(0))
+  dec = OccDecoder(_conv_only_cfg('channel'), feat_dim=4, num_levels=1, rngs=nnx.Rngs(0))
   feats = [jnp.zeros((1, 6, 2, 3, 4))]
 
   def loss(m):
@@ -92,3 +92,21 @@ def test_bf16_compute_fp32_params():
   assert all(p.dtype == jnp.float32 for p in jax.tree.leaves(nnx.state(dec, nnx.Param)))
   out = nnx.jit(lambda m: m([jnp.zeros((1, 6, 2, 3, 4))], None))(dec)
   assert all(l.dtype == jnp.float32 and np.isfinite(np.asarray(l)).all() for l in out['logits'])
+
+
+def test_dwconv_cpu_path_equals_grouped_conv():
+  m = blocks.DWConv3d(5, rngs=nnx.Rngs(0))
+  x = jnp.asarray(np.random.default_rng(2).normal(size=(2, 4, 3, 5, 5)), jnp.float32)
+  k = m.kernel[...]
+
+  def grouped(x, k):
+    return jax.lax.conv_general_dilated(x, k, (1, 1, 1), 'SAME', dimension_numbers=('NDHWC', 'DHWIO', 'NDHWC'),
+                                        feature_group_count=5)
+
+  shifted = lambda x, k: blocks._dw_shifted_sum(x, k[:, :, :, 0])
+  # Same 27 products, different summation order.
+  np.testing.assert_allclose(np.asarray(m(x)), np.asarray(grouped(x, k) + m.bias[...]), atol=1e-5)
+  g1 = jax.grad(lambda x, k: jnp.sum(jnp.sin(shifted(x, k))), (0, 1))(x, k)
+  g2 = jax.grad(lambda x, k: jnp.sum(jnp.sin(grouped(x, k))), (0, 1))(x, k)
+  for a, b in zip(g1, g2):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4)

@@ -17,11 +17,12 @@ def _cfg(kind='vggt', frozen=True, dtype='float32'):
   cfg.dtype = dtype
   enc = cfg.encoder
   enc.kind, enc.frozen = kind, frozen
-  enc.img_size, enc.embed_dim, enc.depth, enc.num_heads = 42, 32, 2, 2
-  enc.dino_embed_dim, enc.dino_depth, enc.dino_num_heads = 32, 2, 2
-  enc.layers = (0, 1, 1, 1) if kind == 'vggt' else (0, 1, 0, 1)
+  enc.img_size, enc.embed_dim, enc.depth, enc.num_heads = 42, 32, 1, 2
+  enc.dino_embed_dim, enc.dino_depth, enc.dino_num_heads = 32, 1, 2
+  enc.layers = (0, 0, 0, 0)
   cfg.neck.features, cfg.neck.out_channels = 8, (8, 8, 16, 16)
   cfg.head.dims = (16, 16, 8)
+  cfg.head.blocks = (('cross', 'conv'), ('cross',), ('conv',))  # every block kind, fewest blocks
   cfg.head.pada.num_points = 2
   cfg.head.grid_size = (8, 8, 4)
   return cfg

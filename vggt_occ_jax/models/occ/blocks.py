@@ -17,10 +17,44 @@ import jax.numpy as jnp
 from flax import nnx
 
 
-def dwconv3d(dim: int, *, dtype, rngs: nnx.Rngs) -> nnx.Conv:
-  """Depthwise 3x3x3 convolution (groups = channels), zero 'SAME' padding, with bias."""
-  return nnx.Conv(dim, dim, kernel_size=(3, 3, 3), padding='SAME', feature_group_count=dim, dtype=dtype,
-                  rngs=rngs)
+def _dw_shifted_sum(x: jax.Array, kernel: jax.Array) -> jax.Array:
+  """Depthwise 3x3x3 'SAME' conv as 27 shifted multiply-adds: x [B,X,Y,Z,C], kernel [3,3,3,C]."""
+  _, nx, ny, nz, _ = x.shape
+  xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (1, 1), (0, 0)))
+  out = jnp.zeros_like(x)
+  for a in range(3):
+    for b in range(3):
+      for c in range(3):
+        out = out + xp[:, a:a + nx, b:b + ny, c:c + nz] * kernel[a, b, c]
+  return out
+
+
+class DWConv3d(nnx.Module):
+  """Depthwise 3x3x3 convolution (groups = channels), zero 'SAME' padding, with bias, on [B,X,Y,Z,C].
+
+  Parameters as ``nnx.Conv(C, C, (3,3,3), feature_group_count=C)`` (kernel [3,3,3,1,C], bias [C]). XLA:CPU
+  runs grouped 3D convolutions very slowly (~40x a dense op of the same size), so on CPU the op is 27
+  shifted multiply-adds, rematerialised in the backward pass (only x is kept); elsewhere ``lax.conv``.
+  """
+
+  def __init__(self, dim: int, *, dtype=jnp.float32, rngs: nnx.Rngs):
+    self.dtype = dtype
+    self.kernel = nnx.Param(nnx.initializers.lecun_normal()(rngs.params(), (3, 3, 3, 1, dim), jnp.float32))
+    self.bias = nnx.Param(jnp.zeros((dim,), jnp.float32))
+
+  def __call__(self, x: jax.Array) -> jax.Array:
+    x = x.astype(self.dtype)
+    k = self.kernel[...].astype(self.dtype)
+    if jax.default_backend() == 'cpu':
+      y = jax.checkpoint(_dw_shifted_sum)(x, k[:, :, :, 0])
+    else:
+      y = jax.lax.conv_general_dilated(x, k, (1, 1, 1), 'SAME', dimension_numbers=('NDHWC', 'DHWIO', 'NDHWC'),
+                                       feature_group_count=x.shape[-1])
+    return y + self.bias[...].astype(self.dtype)
+
+
+def dwconv3d(dim: int, *, dtype, rngs: nnx.Rngs) -> DWConv3d:
+  return DWConv3d(dim, dtype=dtype, rngs=rngs)
 
 
 class ConvBlock3d(nnx.Module):

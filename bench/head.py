@@ -1,0 +1,106 @@
+"""Paper-scale VGGT-Occ head (DPT neck + PA-DA decoder) on CPU: forward and forward+backward time, peak RSS.
+
+Batch 1, 6 cameras at 378x672 (27x48 patches), random encoder tokens for the 4 consumed layers
+[1,6,5+27*48,2048] (the frozen encoder is not run), a nuScenes-like ring of 6 pinhole cameras, paper grids
+50x50x4 / 100x100x8 / 200x200x16. Parameters are random (values do not change the cost). Each (dtype, mode)
+runs in a fresh subprocess so its peak RSS is its own; median of --runs timed runs after one warm-up.
+
+  python bench/head.py [--runs 3] [--query-chunk 10000] [--configs float32:fwd,float32:fwdbwd,...]
+"""
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+PATCH_HW = (27, 48)
+
+
+def child(dtype_name: str, mode: str, runs: int, query_chunk: int):
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+  from flax import nnx
+
+  from configs import surroundocc_nuscenes
+  from vggt_occ_jax.models.occ.model import DTYPES, build_decoder, build_neck, run_head
+
+  cfg = surroundocc_nuscenes.get_config().model
+  cfg.dtype = dtype_name
+  cfg.head.pada.query_chunk = query_chunk or None
+  dtype = DTYPES[dtype_name]
+  h, w = 14 * PATCH_HW[0], 14 * PATCH_HW[1]
+  dim_in = 2 * cfg.encoder.embed_dim
+
+  def build():
+    return build_neck(cfg, dim_in, dtype=dtype, rngs=nnx.Rngs(0)), build_decoder(cfg, dtype=dtype, rngs=nnx.Rngs(1))
+
+  graphdef, abstract = nnx.split(nnx.eval_shape(build))
+  rng = np.random.default_rng(0)
+  state = jax.tree.map(lambda s: jnp.asarray(0.02 * rng.standard_normal(s.shape, np.float32), s.dtype), abstract)
+  p = 5 + PATCH_HW[0] * PATCH_HW[1]
+  tokens = {l: jnp.asarray(rng.standard_normal((1, 6, p, dim_in), np.float32), dtype) for l in cfg.encoder.layers}
+  k = np.tile(np.array([[0.42 * 1266, 0, w / 2], [0, 0.42 * 1266, h / 2], [0, 0, 1]], np.float32), (1, 6, 1, 1))
+  yaw = np.deg2rad([0, -55, 55, 180, 110, -110])
+  l2c = np.zeros((1, 6, 4, 4), np.float32)
+  for i, a in enumerate(yaw):  # camera looks along (-sin a, cos a) in the LiDAR frame, 1.8 m up
+    c, s = np.cos(a), np.sin(a)
+    l2c[0, i, :3, :3] = [[c, s, 0], [0, 0, -1], [-s, c, 0]]
+    l2c[0, i, :3, 3] = l2c[0, i, :3, :3] @ np.array([0, 0, -1.8])
+    l2c[0, i, 3, 3] = 1
+  k, l2c = jnp.asarray(k), jnp.asarray(l2c)
+
+  def loss(st, tokens, k, l2c):
+    neck, dec = nnx.merge(graphdef, st)
+    out = run_head(neck, dec, tokens, 5, (h, w), k, l2c)
+    return sum(jnp.mean(l) for l in out['logits'])
+
+  fn = jax.jit(loss if mode == 'fwd' else jax.grad(loss))
+  t0 = time.perf_counter()
+  jax.block_until_ready(fn(state, tokens, k, l2c))
+  first = time.perf_counter() - t0
+  times = []
+  for _ in range(runs):
+    t0 = time.perf_counter()
+    jax.block_until_ready(fn(state, tokens, k, l2c))
+    times.append(time.perf_counter() - t0)
+  print(json.dumps(dict(dtype=dtype_name, mode=mode, median_s=statistics.median(times), runs_s=times,
+                        compile_plus_first_s=first,
+                        peak_rss_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20)))
+
+
+def main():
+  ap = argparse.ArgumentParser()
+  ap.add_argument('--runs', type=int, default=3)
+  ap.add_argument('--query-chunk', type=int, default=10000)
+  ap.add_argument('--configs', default='float32:fwd,float32:fwdbwd,bfloat16:fwd,bfloat16:fwdbwd')
+  ap.add_argument('--timeout', type=int, default=900)
+  ap.add_argument('--child', default=None)
+  a = ap.parse_args()
+  if a.child:
+    dtype, mode = a.child.split(':')
+    child(dtype, mode, a.runs, a.query_chunk)
+    return
+  results = []
+  for conf in a.configs.split(','):
+    cmd = [sys.executable, __file__, '--child', conf, '--runs', str(a.runs), '--query-chunk', str(a.query_chunk)]
+    try:
+      r = subprocess.run(cmd, capture_output=True, text=True, timeout=a.timeout, check=False)
+      lines = [l for l in r.stdout.splitlines() if l.startswith('{')]
+      results.append(json.loads(lines[-1]) if lines else dict(config=conf, error=[l for l in r.stderr.splitlines() if 'Error' in l or 'error' in l][-5:] or r.stderr[-1500:]))
+    except subprocess.TimeoutExpired:
+      results.append(dict(config=conf, error=f'timeout {a.timeout}s'))
+  print(json.dumps(dict(
+      bench='head', what='DPT neck + PA-DA decoder, paper config, batch 1, 6 cameras 378x672, random encoder tokens',
+      query_chunk=a.query_chunk, results=results,
+      machine=dict(processor=platform.processor(), cpu_count=os.cpu_count(), loadavg=os.getloadavg()),
+  ), indent=1))
+
+
+if __name__ == '__main__':
+  main()
