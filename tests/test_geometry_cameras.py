@@ -45,6 +45,11 @@ def _opencv(kind, pts):
   return pix.reshape(-1, 2), dpt.reshape(-1, 2, 3)
 
 
+@jax.jit
+def _jac_and_projection(cam, pts):
+  return jacobian.projection_jacobian(cam, pts, with_projection=True)
+
+
 @pytest.mark.parametrize("kind", ["pinhole", "fisheye"])
 def test_against_opencv(kind):
   pts = _points()
@@ -52,13 +57,13 @@ def test_against_opencv(kind):
   wh = np.array([HW[1], HW[0]], np.float64)
   with jax.enable_x64(True):
     cam = _camera(kind, jnp.float64)
-    jac, (uv, depth, _) = jacobian.projection_jacobian(cam, jnp.asarray(pts), with_projection=True)
+    jac, (uv, depth, _) = _jac_and_projection(cam, jnp.asarray(pts))
     # float64 on both sides: agreement to rounding.
     np.testing.assert_allclose(np.asarray(uv) * wh, pix_ref, rtol=0, atol=1e-8)
     np.testing.assert_allclose(np.asarray(jac) * wh[:, None], jac_ref, rtol=1e-9, atol=1e-9)
     np.testing.assert_allclose(np.asarray(depth), pts[:, 2])
   cam32 = _camera(kind, jnp.float32)
-  uv32 = np.asarray(cam32.project(jnp.asarray(pts, jnp.float32))[0])
+  uv32 = np.asarray(_jac_and_projection(cam32, jnp.asarray(pts, jnp.float32))[1][0])
   # float32 pixels: relative rounding 1e-7 of ~1e4-pixel intermediate values.
   np.testing.assert_allclose(uv32 * wh, pix_ref, rtol=0, atol=5e-3)
 
@@ -88,14 +93,13 @@ def test_batched_broadcasting():
   pts = rng.normal(size=(b, 1, q, 3)) * 10
   for cam_cls, extra in [(cameras.PinholeCamera, ()), (cameras.FisheyeCamera, (dist,))]:
     cam = cam_cls(jnp.asarray(ks, jnp.float32), jnp.asarray(ext, jnp.float32), *map(jnp.asarray, extra), image_hw=HW)
-    uv, depth, valid = cam.project(jnp.asarray(pts, jnp.float32))
-    assert uv.shape == (b, n, q, 2) and depth.shape == valid.shape == (b, n, q)
+    jac, (uv, depth, valid) = jax.jit(
+        lambda c, p: jacobian.projection_jacobian(c, p, with_projection=True))(cam, jnp.asarray(pts, jnp.float32))
+    assert uv.shape == (b, n, q, 2) and depth.shape == valid.shape == (b, n, q) and jac.shape == (b, n, q, 2, 3)
     one = jax.tree.map(lambda x: x[1, 2], cam)
-    uv1, depth1, _ = one.project(jnp.asarray(pts[1, 0], jnp.float32))
+    uv1, depth1, _ = jax.jit(lambda c, p: c.project(p))(one, jnp.asarray(pts[1, 0], jnp.float32))
     np.testing.assert_allclose(uv[1, 2], uv1, rtol=1e-6)
     np.testing.assert_allclose(depth[1, 2], depth1, rtol=1e-6)
-    jac = jacobian.projection_jacobian(cam, jnp.asarray(pts, jnp.float32))
-    assert jac.shape == (b, n, q, 2, 3)
 
 
 def test_real_rig_matches_surroundocc_lidar2img():
@@ -106,7 +110,7 @@ def test_real_rig_matches_surroundocc_lidar2img():
   ext = jnp.asarray([rig["cams"][c]["lidar2cam"] for c in names], jnp.float32)
   cam = cameras.PinholeCamera(ks, ext, (900, 1600))
   np.testing.assert_allclose(cam.lidar2img, np.asarray(rig["lidar2img_surroundocc"]), rtol=1e-5, atol=1e-3)
-  uv, depth, valid = cam.project(jnp.asarray([[0.0, 10.0, 0.0]]))
+  _, (uv, depth, valid) = _jac_and_projection(cam, jnp.asarray([[0.0, 10.0, 0.0]]))
   # Points [1, 3] against cameras [6]: outputs [6, ...].
   np.testing.assert_allclose(uv[0] * jnp.array([1600, 900]), [823.0, 473.9], atol=0.05)  # reference §6
   np.testing.assert_allclose(depth[0], 9.5688, atol=1e-3)
