@@ -6,6 +6,9 @@ Batch 1, 6 cameras at 378x672 (27x48 patches), random encoder tokens for the 4 c
 runs in a fresh subprocess so its peak RSS is its own; median of --runs timed runs after one warm-up.
 
   python bench/head.py [--runs 3] [--query-chunk 10000] [--configs float32:fwd,float32:fwdbwd,...]
+
+Before running, each config is compiled and its XLA temp-buffer size checked against --max-temp-gb (the
+machine is shared: 24 GB); the compiled FLOP count is reported too.
 """
 
 import argparse
@@ -21,7 +24,7 @@ import time
 PATCH_HW = (27, 48)
 
 
-def child(dtype_name: str, mode: str, runs: int, query_chunk: int):
+def child(dtype_name: str, mode: str, runs: int, query_chunk: int, max_temp_gb: float):
   import jax
   import jax.numpy as jnp
   import numpy as np
@@ -60,7 +63,18 @@ def child(dtype_name: str, mode: str, runs: int, query_chunk: int):
     out = run_head(neck, dec, tokens, 5, (h, w), k, l2c)
     return sum(jnp.mean(l) for l in out['logits'])
 
-  fn = jax.jit(loss if mode == 'fwd' else jax.grad(loss))
+  t0 = time.perf_counter()
+  fn = jax.jit(loss if mode == 'fwd' else jax.grad(loss)).lower(state, tokens, k, l2c).compile()
+  compile_s = time.perf_counter() - t0
+  mem = fn.memory_analysis()
+  temp_gb = getattr(mem, 'temp_size_in_bytes', 0) / 2 ** 30
+  cost = fn.cost_analysis()
+  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+  info = dict(dtype=dtype_name, mode=mode, compile_s=compile_s, xla_temp_gb=temp_gb,
+              xla_gflops=float(cost.get('flops', 0)) / 1e9)
+  if temp_gb > max_temp_gb:
+    print(json.dumps(dict(info, skipped=f'XLA temp buffers {temp_gb:.1f} GB > --max-temp-gb {max_temp_gb}')))
+    return
   t0 = time.perf_counter()
   jax.block_until_ready(fn(state, tokens, k, l2c))
   first = time.perf_counter() - t0
@@ -69,8 +83,7 @@ def child(dtype_name: str, mode: str, runs: int, query_chunk: int):
     t0 = time.perf_counter()
     jax.block_until_ready(fn(state, tokens, k, l2c))
     times.append(time.perf_counter() - t0)
-  print(json.dumps(dict(dtype=dtype_name, mode=mode, median_s=statistics.median(times), runs_s=times,
-                        compile_plus_first_s=first,
+  print(json.dumps(dict(info, median_s=statistics.median(times), runs_s=times, first_run_s=first,
                         peak_rss_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20)))
 
 
@@ -80,15 +93,17 @@ def main():
   ap.add_argument('--query-chunk', type=int, default=10000)
   ap.add_argument('--configs', default='float32:fwd,float32:fwdbwd,bfloat16:fwd,bfloat16:fwdbwd')
   ap.add_argument('--timeout', type=int, default=900)
+  ap.add_argument('--max-temp-gb', type=float, default=16.0, help='skip running a config whose XLA buffers exceed this')
   ap.add_argument('--child', default=None)
   a = ap.parse_args()
   if a.child:
     dtype, mode = a.child.split(':')
-    child(dtype, mode, a.runs, a.query_chunk)
+    child(dtype, mode, a.runs, a.query_chunk, a.max_temp_gb)
     return
   results = []
   for conf in a.configs.split(','):
-    cmd = [sys.executable, __file__, '--child', conf, '--runs', str(a.runs), '--query-chunk', str(a.query_chunk)]
+    cmd = [sys.executable, __file__, '--child', conf, '--runs', str(a.runs), '--query-chunk', str(a.query_chunk),
+           '--max-temp-gb', str(a.max_temp_gb)]
     try:
       r = subprocess.run(cmd, capture_output=True, text=True, timeout=a.timeout, check=False)
       lines = [l for l in r.stdout.splitlines() if l.startswith('{')]

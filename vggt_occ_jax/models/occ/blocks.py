@@ -17,6 +17,10 @@ import jax.numpy as jnp
 from flax import nnx
 
 
+# 'auto': shifted sums on CPU, lax grouped conv elsewhere; 'conv' / 'shifted' force one (benchmarks).
+DW_IMPL = 'auto'
+
+
 def _dw_shifted_sum(x: jax.Array, kernel: jax.Array) -> jax.Array:
   """Depthwise 3x3x3 'SAME' conv as 27 shifted multiply-adds: x [B,X,Y,Z,C], kernel [3,3,3,C]."""
   _, nx, ny, nz, _ = x.shape
@@ -45,7 +49,7 @@ class DWConv3d(nnx.Module):
   def __call__(self, x: jax.Array) -> jax.Array:
     x = x.astype(self.dtype)
     k = self.kernel[...].astype(self.dtype)
-    if jax.default_backend() == 'cpu':
+    if DW_IMPL == 'shifted' or (DW_IMPL == 'auto' and jax.default_backend() == 'cpu'):
       y = jax.checkpoint(_dw_shifted_sum)(x, k[:, :, :, 0])
     else:
       y = jax.lax.conv_general_dilated(x, k, (1, 1, 1), 'SAME', dimension_numbers=('NDHWC', 'DHWIO', 'NDHWC'),
