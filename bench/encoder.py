@@ -6,7 +6,8 @@ PyTorch on these machines: 2.30 s median, 828 MB peak RSS (2 threads).
 
 Each (precision, attention impl) runs in a fresh subprocess so its peak RSS is its own. Prints one JSON object:
 per run the jitted forward's median / min / all wall times (2 warm-ups, --runs timed), the process CPU seconds
-per forward, peak RSS (ru_maxrss) and RSS after building the model; plus load average, cpu count, processor.
+per forward (robust to other jobs on a shared machine), peak RSS (ru_maxrss), the RSS after import / building
+the params / compiling, XLA's temp and output sizes; plus load average, cpu count, processor.
 
   python bench/encoder.py [--runs 5] [--dtypes float32,bfloat16] [--impls auto]
 """
@@ -14,6 +15,7 @@ per forward, peak RSS (ru_maxrss) and RSS after building the model; plus load av
 from __future__ import annotations
 
 import argparse
+import ctypes
 import json
 import os
 import platform
@@ -27,7 +29,13 @@ TORCH_BASELINE = {"median_s": 2.30, "peak_rss_mb": 828.0, "source": "vggt_refere
 
 
 def _rss_mb() -> float:
+  """Peak RSS so far (MB)."""
   return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _current_rss_mb() -> float:
+  with open("/proc/self/statm") as f:
+    return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
 def worker(dtype_name: str, impl: str, runs: int) -> dict:
@@ -48,6 +56,7 @@ def worker(dtype_name: str, impl: str, runs: int) -> dict:
   rng = np.random.default_rng(4000)
   state = jax.tree.map(lambda a: jnp.asarray(0.02 * rng.standard_normal(a.shape, np.float32)), abstract)
   images = jax.random.uniform(jax.random.key(4002), (1, 6, 252, 448, 3), jnp.float32)
+  ctypes.CDLL("libc.so.6").malloc_trim(0)  # hand the NumPy temporaries back, so RSS counts the params only
 
   @jax.jit
   def forward(state, images):
@@ -55,22 +64,27 @@ def worker(dtype_name: str, impl: str, runs: int) -> dict:
       return nnx.merge(graphdef, state)(images)[0]
 
   jax.block_until_ready(images)
-  rss_built = _rss_mb()
+  rss_built = _current_rss_mb()
   t0 = time.perf_counter()
-  jax.block_until_ready(forward(state, images))
+  compiled = forward.lower(state, images).compile()
   compile_s = time.perf_counter() - t0
-  jax.block_until_ready(forward(state, images))
+  rss_compiled = _current_rss_mb()
+  mem = compiled.memory_analysis()
+  for _ in range(2):
+    jax.block_until_ready(compiled(state, images))
   times, cpu = [], []
   for _ in range(runs):
     c0, t0 = time.process_time(), time.perf_counter()
-    jax.block_until_ready(forward(state, images))
+    jax.block_until_ready(compiled(state, images))
     times.append(time.perf_counter() - t0)
     cpu.append(time.process_time() - c0)
   return {
     "dtype": dtype_name, "attention_impl": impl, "median_s": statistics.median(times), "min_s": min(times),
     "times_s": [round(t, 4) for t in times], "cpu_s_per_forward": statistics.median(cpu),
-    "first_call_s": compile_s, "peak_rss_mb": _rss_mb(), "rss_after_import_mb": rss_import,
-    "rss_after_build_mb": rss_built, "params": int(sum(x.size for x in jax.tree.leaves(state))),
+    "compile_s": compile_s, "peak_rss_mb": _rss_mb(), "rss_after_import_mb": rss_import,
+    "rss_after_build_mb": rss_built, "rss_after_compile_mb": rss_compiled,
+    "xla_temp_mb": mem.temp_size_in_bytes / 2**20, "xla_output_mb": mem.output_size_in_bytes / 2**20,
+    "params": int(sum(x.size for x in jax.tree.leaves(state))),
     "speedup_vs_torch": TORCH_BASELINE["median_s"] / statistics.median(times),
   }
 
