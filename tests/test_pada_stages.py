@@ -163,7 +163,10 @@ def test_stage3_fusion_formula():
     w, b = layer.output_proj.kernel[...], layer.output_proj.bias[...]
     v = jnp.stack([(s - query - b) @ jnp.linalg.inv(w) for s in singles], 1)  # [1, N, Q, C]
     m = aux["mask"][..., None]
-    gam = jax.nn.sigmoid(layer._gates(query, projection_jacobian(cam, ref[:, None]), aux["mask"]))
+    # The literal stage-3 MLPs: gamma_n = sigmoid(MLP_gate([f || MLP_geo(1000 flatten(J_n))])).
+    jac = jnp.where(m[..., None], projection_jacobian(cam, ref[:, None]), 0).reshape(m.shape[:3] + (6,))
+    f_n = jnp.broadcast_to(query[:, None], m.shape[:3] + (C,))
+    gam = jax.nn.sigmoid(layer.gate_mlp(jnp.concatenate([f_n, layer.geo_mlp(jac * 1000)], -1)))
     expected = jnp.sum(m * gam * v, 1) / jnp.where(jnp.sum(m * gam, 1) > 0, jnp.sum(m * gam, 1), 1)
     np.testing.assert_allclose((out - query - b) @ jnp.linalg.inv(w), expected, rtol=1e-9, atol=1e-9)  # f64
 

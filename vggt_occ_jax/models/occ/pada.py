@@ -130,13 +130,17 @@ class PADA(nnx.Module):
     """Stage 3 gate logits [B, N, Q, C] from f [B, Q, C] and the detached J at p_ref [B, N, Q, 2, 3]."""
     b, n, q = seen.shape
     jac = jnp.where(seen[..., None, None], jax.lax.stop_gradient(jac_ref), 0)  # unseen cameras: J := 0
-    geo = self.geo_mlp((jac.reshape(b, n, q, 6) * JACOBIAN_SCALE).astype(self.dtype))
-    first, rest = self.gate_mlp.layers[0], self.gate_mlp.layers[1:]
+    geo_hidden = (jac.reshape(b, n, q, 6) * JACOBIAN_SCALE).astype(self.dtype)
+    for layer in self.geo_mlp.layers[:-1]:
+      geo_hidden = layer(geo_hidden)
+    geo_out, first = self.geo_mlp.layers[-1], self.gate_mlp.layers[0]
     kernel = first.kernel[...].astype(self.dtype)
-    # Linear on [f || g_n]: the f half once per query, the g half per camera.
-    hidden = (query.astype(self.dtype) @ kernel[: self.dim])[:, None] + geo @ kernel[self.dim:]
-    hidden = hidden + first.bias[...].astype(self.dtype)
-    for layer in rest:
+    w_geo, w_gate = geo_out.kernel[...].astype(self.dtype), kernel[self.dim:]
+    # Linear on [f || g_n] with g_n = W_geo h_n + b_geo: the f half once per query; MLP_geo's last Linear and
+    # the g half act as one matrix W_geo W_g (same function and gradients): one C x C product per camera.
+    bias = geo_out.bias[...].astype(self.dtype) @ w_gate + first.bias[...].astype(self.dtype)
+    hidden = (query.astype(self.dtype) @ kernel[: self.dim])[:, None] + geo_hidden @ (w_geo @ w_gate) + bias
+    for layer in self.gate_mlp.layers[1:]:
       hidden = layer(hidden)
     return hidden
 
