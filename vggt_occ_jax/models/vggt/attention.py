@@ -59,8 +59,8 @@ def _softmax_av(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
 
 
 def _query_block(batch_heads: int, n: int, block_bytes: int) -> int:
-  """Balanced query-block size (multiple of 8) whose fp32 logits fit in ``block_bytes``."""
-  target = max(8, block_bytes // (4 * batch_heads * n))
+  """Balanced query-block size (multiple of 8, >= 32) whose fp32 logits fit in ``block_bytes`` where possible."""
+  target = max(32, block_bytes // (4 * batch_heads * n))
   num_blocks = math.ceil(n / target)
   return min(n, 8 * math.ceil(n / num_blocks / 8))
 
