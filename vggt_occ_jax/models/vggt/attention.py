@@ -7,8 +7,9 @@ Implementations (``impl``):
 - ``"reference"``: one einsum + fp32 softmax + einsum; materialises [B, heads, N, N] logits.
 - ``"chunked"``: the same maths over query blocks (``lax.map``), heads-first [B, heads, n, hd]
   matmuls, scale folded into q, exp in fp32 and the softmax normalisation applied to the [n, hd]
-  output instead of the [n, N] probabilities. Only one block of logits is live at a time, which
-  keeps it in cache: on CPU this is ~2.7x faster than ``"reference"`` at 3486 tokens.
+  output instead of the [n, N] probabilities. Only one ~8 MB block of logits is live at a time (no
+  [N, N] round trips through DRAM, O(n N) memory): on 2 CPU cores ~2.7x faster than ``"reference"`` at
+  3486 tokens (global, 6 heads) and ~1.6x at 581 (bench/attention.py); exact up to fp32 rounding.
 - ``"cudnn"``: ``jax.nn.dot_product_attention(implementation="cudnn")`` (GPU, fp16/bf16).
 - ``"auto"`` (default): cudnn on GPU for half-precision inputs, otherwise chunked.
 
@@ -24,7 +25,7 @@ import jax
 from jax import lax
 import jax.numpy as jnp
 
-# Bytes of fp32 logits per query block ([B, heads, n, N]); sized to stay in L2/L3 on CPU.
+# Bytes of fp32 logits per query block ([B, heads, n, N]); 2-16 MB measured alike, 32 MB+ slower on CPU.
 _BLOCK_BYTES = 8 * 2**20
 
 
