@@ -25,7 +25,7 @@ import jax
 from jax import lax
 import jax.numpy as jnp
 
-# Bytes of fp32 logits per query block ([B, heads, n, N]); 2-16 MB measured alike, 32 MB+ slower on CPU.
+# Bytes of fp32 logits per query block ([B, heads, n, N]): 5-11 MB measured alike on CPU, >= 21 MB slower.
 _BLOCK_BYTES = 8 * 2**20
 
 
