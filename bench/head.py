@@ -24,7 +24,7 @@ import time
 PATCH_HW = (27, 48)
 
 
-def child(dtype_name: str, mode: str, runs: int, query_chunk: int, max_temp_gb: float):
+def child(dtype_name: str, mode: str, runs: int, query_chunk: int, max_temp_gb: float, remat: bool):
   import jax
   import jax.numpy as jnp
   import numpy as np
@@ -36,6 +36,7 @@ def child(dtype_name: str, mode: str, runs: int, query_chunk: int, max_temp_gb: 
   cfg = surroundocc_nuscenes.get_config().model
   cfg.dtype = dtype_name
   cfg.head.pada.query_chunk = query_chunk or None
+  cfg.head.remat = remat
   dtype = DTYPES[dtype_name]
   h, w = 14 * PATCH_HW[0], 14 * PATCH_HW[1]
   dim_in = 2 * cfg.encoder.embed_dim
@@ -70,7 +71,7 @@ def child(dtype_name: str, mode: str, runs: int, query_chunk: int, max_temp_gb: 
   temp_gb = getattr(mem, 'temp_size_in_bytes', 0) / 2 ** 30
   cost = fn.cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-  info = dict(dtype=dtype_name, mode=mode, compile_s=compile_s, xla_temp_gb=temp_gb,
+  info = dict(dtype=dtype_name, mode=mode, remat=remat, compile_s=compile_s, xla_temp_gb=temp_gb,
               xla_gflops=float(cost.get('flops', 0)) / 1e9)
   if temp_gb > max_temp_gb:
     print(json.dumps(dict(info, skipped=f'XLA temp buffers {temp_gb:.1f} GB > --max-temp-gb {max_temp_gb}')))
@@ -94,16 +95,17 @@ def main():
   ap.add_argument('--configs', default='float32:fwd,float32:fwdbwd,bfloat16:fwd,bfloat16:fwdbwd')
   ap.add_argument('--timeout', type=int, default=900)
   ap.add_argument('--max-temp-gb', type=float, default=16.0, help='skip running a config whose XLA buffers exceed this')
+  ap.add_argument('--remat', action='store_true', help='rematerialise every decoder block (model.head.remat)')
   ap.add_argument('--child', default=None)
   a = ap.parse_args()
   if a.child:
     dtype, mode = a.child.split(':')
-    child(dtype, mode, a.runs, a.query_chunk, a.max_temp_gb)
+    child(dtype, mode, a.runs, a.query_chunk, a.max_temp_gb, a.remat)
     return
   results = []
   for conf in a.configs.split(','):
     cmd = [sys.executable, __file__, '--child', conf, '--runs', str(a.runs), '--query-chunk', str(a.query_chunk),
-           '--max-temp-gb', str(a.max_temp_gb)]
+           '--max-temp-gb', str(a.max_temp_gb)] + (['--remat'] if a.remat else [])
     try:
       r = subprocess.run(cmd, capture_output=True, text=True, timeout=a.timeout, check=False)
       lines = [l for l in r.stdout.splitlines() if l.startswith('{')]
@@ -112,7 +114,7 @@ def main():
       results.append(dict(config=conf, error=f'timeout {a.timeout}s'))
   print(json.dumps(dict(
       bench='head', what='DPT neck + PA-DA decoder, paper config, batch 1, 6 cameras 378x672, random encoder tokens',
-      query_chunk=a.query_chunk, results=results,
+      query_chunk=a.query_chunk, remat=a.remat, results=results,
       machine=dict(processor=platform.processor(), cpu_count=os.cpu_count(), loadavg=os.getloadavg()),
   ), indent=1))
 
