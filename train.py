@@ -44,17 +44,6 @@ def init_distributed():
     jax.distributed.initialize()
 
 
-def results_table(rows: dict[str, dict]) -> str:
-  """Markdown table in the paper's Table 1 layout (percent); rows: name -> dict(iou, miou, per_class)."""
-  from vggt_occ_jax import evaluation  # pylint: disable=g-import-not-at-top
-  head = ['Method', 'IoU', 'mIoU', *evaluation.TABLE_HEADERS]
-  lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
-  for name, r in rows.items():
-    lines.append('| ' + ' | '.join([name] + [f'{100 * v:.2f}' for v in (r['iou'], r['miou'], *r['per_class'])])
-                 + ' |')
-  return '\n'.join(lines)
-
-
 def main(argv):
   del argv
   init_distributed()
@@ -62,6 +51,7 @@ def main(argv):
   from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
   from vggt_occ_jax.train import loop  # pylint: disable=g-import-not-at-top
   from vggt_occ_jax.train import prior  # pylint: disable=g-import-not-at-top
+  from vggt_occ_jax.train.evaluate import results_table  # pylint: disable=g-import-not-at-top
 
   cfg = _CONFIG.value
   if cfg.data.kind == 'synthetic':
