@@ -43,13 +43,16 @@ def eval_config(cfg, workdir: str | None = None, num_frames: int | None = None):
   return cfg
 
 
-def restore_ema(cfg, step: str = 'best'):
-  """-> (graphdef, states, step): the EMA model of `step` ('best', 'latest' or an int) in cfg.workdir."""
+def restore_ema(cfg, step: str = 'best', run=None):
+  """-> (graphdef, states, step, run): the EMA model of `step` ('best', 'latest' or an int) in cfg.workdir.
+
+  `run` (a `loop.setup(cfg, ...)` result) gives the abstract state and shardings; built when None.
+  """
   from vggt_occ_jax.train import checkpoint as ckpt_lib  # pylint: disable=g-import-not-at-top
   from vggt_occ_jax.train import evaluate as eval_lib  # pylint: disable=g-import-not-at-top
   from vggt_occ_jax.train import loop  # pylint: disable=g-import-not-at-top
   from vggt_occ_jax.train import mesh as mesh_lib  # pylint: disable=g-import-not-at-top
-  run = loop.setup(cfg, loop.occupancy_task())
+  run = run or loop.setup(cfg, loop.occupancy_task())
   ckpt = ckpt_lib.Checkpointer(cfg.workdir, async_save=False)
   try:
     if step == 'best':
@@ -97,12 +100,12 @@ def write_visualizations(graphdef, states, loader, num: int, out_dir: str, *, pu
 
 
 def run_eval(cfg, *, split: str = 'val', step: str = 'best', visualize: int = 0, out: str | None = None,
-             num_batches: int | None = None, progress: bool = True) -> dict:
+             num_batches: int | None = None, progress: bool = True, run=None) -> dict:
   """Restores, evaluates and writes JSON + markdown (+ PNGs); returns the metrics dict with the paths."""
   from vggt_occ_jax.data import pipeline  # pylint: disable=g-import-not-at-top
   from vggt_occ_jax.train import evaluate as eval_lib  # pylint: disable=g-import-not-at-top
   from vggt_occ_jax.train import mesh as mesh_lib  # pylint: disable=g-import-not-at-top
-  graphdef, states, chosen, run = restore_ema(cfg, step)
+  graphdef, states, chosen, run = restore_ema(cfg, step, run)
   put = lambda b: mesh_lib.shard_batch(b, run.batch_sharding)
   loader = lambda: pipeline.make_loader(cfg.data, split, seed=0, shuffle=False, num_epochs=1)
   T = int(cfg.data.num_frames)

@@ -1,7 +1,9 @@
 """eval.py end to end on a tiny checkpoint: restores the EMA params, writes JSON, markdown and PNGs.
 
-The checkpoint is the freshly initialised train state saved through the train checkpointer (no train step
-compiled: what is tested is eval.py's restore / evaluate / report path, not training).
+The checkpoint is the freshly initialised train state with its EMA zeroed, saved through the train
+checkpointer (no train step compiled: what is tested is eval.py's restore / evaluate / report path). Zero
+params give zero logits, so if eval.py really restores the EMA (and not the params, nor the in-memory state),
+every voxel is predicted free (argmax of ties = class 0).
 """
 
 import json
@@ -10,6 +12,8 @@ import pathlib
 import sys
 
 import cv2
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -50,21 +54,24 @@ def checkpointed(tmp_path_factory):
   cfg = tiny_config(tmp_path_factory.mktemp('e2e'))
   run = loop.setup(cfg, loop.occupancy_task())
   ckpt = ckpt_lib.Checkpointer(cfg.workdir, async_save=False)
-  ckpt.save(0, run.state, run.frozen)
+  zero_ema = run.state.replace(ema=jax.tree.map(jnp.zeros_like, run.state.ema))
+  ckpt.save(0, zero_ema, run.frozen)
   ckpt.close()
-  return cfg
+  return cfg, run
 
 
 def test_eval_writes_json_markdown_and_pngs(checkpointed):
-  cfg = eval_cli.eval_config(checkpointed)
+  cfg, run = checkpointed
+  cfg = eval_cli.eval_config(cfg)
   out = os.path.join(cfg.workdir, 'eval_out')
-  m = eval_cli.run_eval(cfg, split='val', step='latest', visualize=2, out=out, progress=False)
+  m = eval_cli.run_eval(cfg, split='val', step='latest', visualize=2, out=out, progress=False, run=run)
   assert m['num_samples'] == 3 and m['num_frames'] == 1 and m['step'] == 0
   with open(os.path.join(out, 'val_T1_step0.json'), encoding='utf-8') as f:
     saved = json.load(f)
   assert len(saved['per_class']) == 16 and np.asarray(saved['counts']).shape == (17, 3)
   counts = np.asarray(saved['counts'])
   assert counts[1:, 1].sum() == counts[0, 1], 'the class gt counts must add up to the occupied gt count'
+  assert counts[0, 1] > 0 and not counts[:, 2].any(), 'the zeroed EMA must predict every voxel free'
   md = pathlib.Path(out, 'val_T1_step0.md').read_text()
   header = md.splitlines()[2]
   assert header.startswith('| Method | IoU | mIoU | barrier |') and header.endswith('| vegetation |')
