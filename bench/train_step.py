@@ -73,11 +73,15 @@ def main():
   p.add_argument('--runs', type=int, default=3)
   p.add_argument('--child', action='store_true')
   p.add_argument('--fsdp', type=int, default=1)
+  p.add_argument('--with_fsdp', action='store_true', help='also time 8 devices as data 4 x fsdp 2')
   args = p.parse_args()
   if args.child:
     return child(args)
   results = {}
-  for name, devices, fsdp in (('cpu_1_device', 1, 1), ('cpu_8_devices_data8', 8, 1), ('cpu_8_devices_data4_fsdp2', 8, 2)):
+  layouts = [('cpu_1_device', 1, 1), ('cpu_8_devices_data8', 8, 1)]
+  if args.with_fsdp:
+    layouts.append(('cpu_8_devices_data4_fsdp2', 8, 2))
+  for name, devices, fsdp in layouts:
     env = dict(os.environ, JAX_PLATFORMS='cpu', XLA_FLAGS=f'--xla_force_host_platform_device_count={devices}')
     cmd = [sys.executable, os.path.abspath(__file__), '--child', '--batch', str(args.batch), '--steps',
            str(args.steps), '--runs', str(args.runs), '--fsdp', str(fsdp)]
