@@ -2,9 +2,8 @@
 
 h_prev [1,100,100,8,256] (S1 output) and h_curr [1,200,200,16,64] (S2 after its blocks) -> fused [1,200,200,16,64].
 FLOPs = compiled cost analysis on CPU (2 per multiply-add, elementwise ops counted too); parameters and inputs
-are abstract, nothing is run. ``variants`` use the depthwise conv as lax grouped conv (the GPU/TPU path);
-``variants_with_cpu_dwconv_lowering`` the CPU path (27 shifted multiply-adds, into which XLA fuses and
-recomputes the gate mix, so it counts more). Also prints a per-op breakdown of 'channel_dw', the patch split that produces
+are abstract, nothing is run. The depthwise conv is counted as lax grouped conv (the GPU/TPU path): the CPU
+path is a 27-trip loop, which XLA's cost analysis counts once. Also prints a per-op breakdown of 'channel_dw', the patch split that produces
 the S2 queries (not part of the fusion), and the SurroundOcc counts of fixtures/occ/decoder_flops.json.
 
   python bench/fusion_flops.py
@@ -54,11 +53,8 @@ def module_flops(make, *shapes):
 
 def main():
   g = 1e-9
-  variants, variants_cpu_lowering = {}, {}
-  for impl, table in (('shifted', variants_cpu_lowering), ('conv', variants)):
-    blocks.DW_IMPL = impl
-    for v in VARIANTS:
-      table[v] = module_flops(lambda r, v=v: Fusion(v, 256, 64, rngs=r), COARSE, FINE) * g
+  blocks.DW_IMPL = 'conv'  # count the depthwise conv as one op (the GPU/TPU path), see the module docstring
+  variants = {v: module_flops(lambda r, v=v: Fusion(v, 256, 64, rngs=r), COARSE, FINE) * g for v in VARIANTS}
   lin = lambda i, o: (lambda r: nnx.Linear(i, o, rngs=r))
   breakdown = dict(
       proj_linear_256to64_at_S1=module_flops(lin(256, 64), COARSE),
@@ -81,7 +77,6 @@ def main():
       bench='fusion_flops', unit='GFLOPs (XLA compiled cost analysis, 2 per MAC)',
       shapes=dict(h_prev=COARSE, h_curr=FINE),
       variants=variants,
-      variants_with_cpu_dwconv_lowering=variants_cpu_lowering,
       channel_dw_breakdown=breakdown,
       patch_split_S1_to_S2_not_in_fusion=patch_split,
       paper=dict(unet=73.4, none=0.0, add='negl.', scalar=2.68, channel=6.02, channel_dw=8.2),

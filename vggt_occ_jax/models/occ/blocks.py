@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 
@@ -21,24 +22,57 @@ from flax import nnx
 DW_IMPL = 'auto'
 
 
+_TAPS = np.stack(np.meshgrid(np.arange(3), np.arange(3), np.arange(3), indexing='ij'), -1).reshape(27, 3)
+
+
+def _tap(xp: jax.Array, t, shape) -> jax.Array:
+  """Slice of the padded volume xp for tap t (offsets _TAPS[t]) of a [B,X,Y,Z,C] output."""
+  off = jnp.asarray(_TAPS)[t]
+  return jax.lax.dynamic_slice(xp, (0, off[0], off[1], off[2], 0), shape)
+
+
+def _pad1(x):
+  return jnp.pad(x, ((0, 0), (1, 1), (1, 1), (1, 1), (0, 0)))
+
+
+def _shifted_sum(x: jax.Array, kernel: jax.Array) -> jax.Array:
+  """Depthwise 3x3x3 'SAME' correlation as 27 shifted multiply-adds: x [B,X,Y,Z,C], kernel [3,3,3,C].
+
+  A fori_loop over the taps keeps one accumulator live (unrolled, XLA:CPU keeps every tap's product).
+  """
+  xp, k = _pad1(x), kernel.reshape(27, -1)
+  body = lambda t, acc: acc + _tap(xp, t, x.shape) * k[t]
+  return jax.lax.fori_loop(0, 27, body, jnp.zeros_like(x))
+
+
+@jax.custom_vjp
 def _dw_shifted_sum(x: jax.Array, kernel: jax.Array) -> jax.Array:
-  """Depthwise 3x3x3 'SAME' conv as 27 shifted multiply-adds: x [B,X,Y,Z,C], kernel [3,3,3,C]."""
-  _, nx, ny, nz, _ = x.shape
-  xp = jnp.pad(x, ((0, 0), (1, 1), (1, 1), (1, 1), (0, 0)))
-  out = jnp.zeros_like(x)
-  for a in range(3):
-    for b in range(3):
-      for c in range(3):
-        out = out + xp[:, a:a + nx, b:b + ny, c:c + nz] * kernel[a, b, c]
-  return out
+  return _shifted_sum(x, kernel)
+
+
+def _dw_fwd(x, kernel):
+  return _shifted_sum(x, kernel), (x, kernel)
+
+
+def _dw_bwd(res, g):
+  """dx = the same op with the flipped kernel; dk[tap] = sum(x shifted by tap * g), one tap at a time."""
+  x, kernel = res
+  dx = _shifted_sum(g, kernel[::-1, ::-1, ::-1])
+  xp = _pad1(x)
+  dk = jax.lax.map(lambda t: jnp.sum((_tap(xp, t, x.shape) * g).astype(jnp.float32), axis=(0, 1, 2, 3)),
+                   jnp.arange(27))
+  return dx, dk.reshape(kernel.shape).astype(kernel.dtype)
+
+
+_dw_shifted_sum.defvjp(_dw_fwd, _dw_bwd)
 
 
 class DWConv3d(nnx.Module):
   """Depthwise 3x3x3 convolution (groups = channels), zero 'SAME' padding, with bias, on [B,X,Y,Z,C].
 
   Parameters as ``nnx.Conv(C, C, (3,3,3), feature_group_count=C)`` (kernel [3,3,3,1,C], bias [C]). XLA:CPU
-  runs grouped 3D convolutions very slowly (~40x a dense op of the same size), so on CPU the op is 27
-  shifted multiply-adds, rematerialised in the backward pass (only x is kept); elsewhere ``lax.conv``.
+  runs grouped 3D convolutions very slowly (~100x a dense op of the same FLOPs), so on CPU the op is 27
+  shifted multiply-adds with a hand-written VJP (only x is kept); elsewhere ``lax.conv``.
   """
 
   def __init__(self, dim: int, *, dtype=jnp.float32, rngs: nnx.Rngs):
@@ -50,7 +84,7 @@ class DWConv3d(nnx.Module):
     x = x.astype(self.dtype)
     k = self.kernel[...].astype(self.dtype)
     if DW_IMPL == 'shifted' or (DW_IMPL == 'auto' and jax.default_backend() == 'cpu'):
-      y = jax.checkpoint(_dw_shifted_sum)(x, k[:, :, :, 0])
+      y = _dw_shifted_sum(x, k[:, :, :, 0])
     else:
       y = jax.lax.conv_general_dilated(x, k, (1, 1, 1), 'SAME', dimension_numbers=('NDHWC', 'DHWIO', 'NDHWC'),
                                        feature_group_count=x.shape[-1])
