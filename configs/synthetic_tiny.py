@@ -23,7 +23,7 @@ def get_config() -> ml_collections.ConfigDict:
   data.val_info = 'infos_val.pkl'
   data.image_size = (112, 196)
   data.grid_size = (48, 48, 8)
-  data.batch_size = 4
+  data.batch_size = 2
   data.num_workers = 0
   data.skip_bad_samples = False
   data.synthetic.num_train = 256
@@ -47,14 +47,15 @@ def get_config() -> ml_collections.ConfigDict:
   model.head.dims = (64, 64, 32)
 
   train = config.train
-  train.steps = 600
+  # Sized for <= ~7 min of training on 2 quiet CPU cores: the step (batch 2) is memory-bound, a few s each.
+  train.steps = 150
   train.lr = 1e-3
-  train.warmup_steps = 50
+  train.warmup_steps = 15
   train.end_lr = 1e-5
   train.accum_steps = 1
   train.ema_decay = 0.99
   train.ema_warmup = True
-  train.log_every = 10
-  train.eval_every = 200
-  train.ckpt_every = 200
+  train.log_every = 5
+  train.eval_every = 150  # once, at the end (validation costs about as much as 30 train steps)
+  train.ckpt_every = 50
   return config
