@@ -1,7 +1,7 @@
 r"""The default: a tiny VGGT-Occ trained from scratch on synthetic scenes, on CPU, in minutes.
 
 Same schema and recipe as the paper config (`surroundocc_nuscenes.py`) with small sizes:
-112x196 images (8x14 patches), grids 12x12x2 / 24x24x4 / 48x48x8, a 64-dim encoder that is trained.
+112x196 images (8x14 patches), grids 8x8x2 / 16x16x4 / 32x32x8, a 64-dim encoder that is trained.
 
   python train.py                                   # this config
   python train.py --config configs/synthetic_tiny.py --config.train.steps=100
@@ -22,8 +22,8 @@ def get_config() -> ml_collections.ConfigDict:
   data.train_info = 'infos_train.pkl'  # a bare name lives in data.root
   data.val_info = 'infos_val.pkl'
   data.image_size = (112, 196)
-  data.grid_size = (48, 48, 8)
-  data.batch_size = 2
+  data.grid_size = (32, 32, 8)  # 48x48x8 with head dims (64,64,32): 2.7x the CPU time per step
+  data.batch_size = 4
   data.num_workers = 0
   data.skip_bad_samples = False
   data.synthetic.num_train = 256
@@ -44,7 +44,8 @@ def get_config() -> ml_collections.ConfigDict:
   enc.frozen = False
   model.neck.features = 32
   model.neck.out_channels = (16, 32, 64, 64)
-  model.head.dims = (64, 64, 32)
+  model.head.dims = (32, 32, 16)
+  model.head.pada.num_points = 2
 
   train = config.train
   # Sized for <= ~7 min of training on 2 quiet CPU cores: the step (batch 2) is memory-bound, a few s each.
