@@ -27,6 +27,7 @@ def parse():
   p.add_argument('--per_device', type=int, default=3, help='micro-batch samples per device (paper: 3 per GPU)')
   p.add_argument('--accum', type=int, default=4, help='accumulation steps (paper: 4)')
   p.add_argument('--remat', action='store_true', help='remat every encoder block')
+  p.add_argument('--head_remat', action='store_true', help='remat the decoder blocks (model.head.remat)')
   return p.parse_args()
 
 
@@ -45,6 +46,7 @@ def main():
   cfg.train.accum_steps = args.accum
   cfg.data.batch_size = args.per_device * args.devices * args.accum
   cfg.model.encoder.remat = args.remat
+  cfg.model.head.remat = args.head_remat
   t0 = time.perf_counter()
   run = loop.setup(cfg, loop.occupancy_task(), abstract=True)
   h, w = cfg.data.image_size
@@ -71,7 +73,7 @@ def main():
       bench='paper_compile', config='configs/surroundocc_nuscenes.py', devices=args.devices,
       mesh=dict(run.mesh.shape), global_batch=b, micro_batch=b // args.accum, accum_steps=args.accum,
       per_device_micro_batch=args.per_device, image_size=[h, w], grid_size=list(cfg.data.grid_size),
-      dtype=cfg.model.dtype, encoder_remat=args.remat,
+      dtype=cfg.model.dtype, encoder_remat=args.remat, head_remat=args.head_remat,
       trainable_params=count(run.state.params), frozen_params=count(run.frozen),
       train_state_bytes_total=nbytes(run.state), frozen_bytes_total=nbytes(run.frozen),
       per_device_memory=per_device, per_device_memory_gib={k: v / 2**30 for k, v in per_device.items()},
