@@ -15,6 +15,7 @@ import os
 
 from absl import app
 from absl import flags
+from absl import logging
 from ml_collections import config_flags
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -131,6 +132,8 @@ def run_eval(cfg, *, split: str = 'val', step: str = 'best', visualize: int = 0,
 
 def main(argv):
   del argv
+  if not flags.FLAGS['verbosity'].present:  # orbax logs every save at INFO; --verbosity=0 shows it
+    logging.set_verbosity(logging.WARNING)
   cfg = eval_config(_CONFIG.value, _WORKDIR.value, _NUM_FRAMES.value)
   metrics = run_eval(cfg, split=_SPLIT.value, step=_STEP.value, visualize=_VISUALIZE.value, out=_OUT.value,
                      num_batches=None if _BATCHES.value < 0 else _BATCHES.value, progress=_PROGRESS.value)
