@@ -30,26 +30,21 @@ def _titled(img: np.ndarray, title: str) -> np.ndarray:
   return np.concatenate([strip, img], 0)
 
 
-def _hstack(tiles: list[np.ndarray]) -> np.ndarray:
-  """Side by side with PAD px gaps, top-aligned, background-filled to the tallest."""
-  height = max(t.shape[0] for t in tiles)
+def _stack(tiles: list[np.ndarray], axis: int) -> np.ndarray:
+  """Tiles along `axis` (1: side by side, top-aligned; 0: in rows, left-aligned) with PAD px gaps,
+  background-filled to the largest extent across that axis."""
+  across = 1 - axis
+  extent = max(t.shape[across] for t in tiles)
+  gap_shape = [extent, extent, 3]
+  gap_shape[axis] = PAD
   out = []
   for i, t in enumerate(tiles):
     if i:
-      out.append(np.full((height, PAD, 3), BACKGROUND, np.uint8))
-    out.append(np.pad(t, ((0, height - t.shape[0]), (0, 0), (0, 0)), constant_values=BACKGROUND))
-  return np.concatenate(out, 1)
-
-
-def _vstack(rows: list[np.ndarray]) -> np.ndarray:
-  """Rows with PAD px gaps, left-aligned, background-filled to the widest."""
-  width = max(r.shape[1] for r in rows)
-  out = []
-  for i, r in enumerate(rows):
-    if i:
-      out.append(np.full((PAD, width, 3), BACKGROUND, np.uint8))
-    out.append(np.pad(r, ((0, 0), (0, width - r.shape[1]), (0, 0)), constant_values=BACKGROUND))
-  return np.concatenate(out, 0)
+      out.append(np.full(gap_shape, BACKGROUND, np.uint8))
+    padding = [(0, 0)] * 3
+    padding[across] = (0, extent - t.shape[across])
+    out.append(np.pad(t, padding, constant_values=BACKGROUND))
+  return np.concatenate(out, axis)
 
 
 def camera_mosaic(images: np.ndarray, width: int) -> np.ndarray:
@@ -60,8 +55,8 @@ def camera_mosaic(images: np.ndarray, width: int) -> np.ndarray:
   for grid_row in CAMERA_GRID:
     cells = [_titled(cv2.resize(np.asarray(images[c], np.uint8), (cell_w, cell_h), interpolation=cv2.INTER_AREA),
                      CAMERA_NAMES[c]) for c in grid_row]
-    rows.append(_hstack(cells))
-  return _vstack(rows)
+    rows.append(_stack(cells, axis=1))
+  return _stack(rows, axis=0)
 
 
 def bev_tile(labels: np.ndarray, size: int) -> np.ndarray:
@@ -87,7 +82,7 @@ def legend(width: int) -> np.ndarray:
     row.append(e)
     used += e.shape[1]
   rows.append(np.concatenate(row, 1))
-  return _vstack(rows)
+  return _stack(rows, axis=0)
 
 
 def sample_report(images: np.ndarray, preds: list[np.ndarray], gt: np.ndarray,
@@ -112,11 +107,11 @@ def sample_report(images: np.ndarray, preds: list[np.ndarray], gt: np.ndarray,
       bev_row.append(_titled(np.concatenate([heat, np.full((tile, 2, 3), BACKGROUND, np.uint8), bar], 1),
                              "gate L%d (coarse=1)" % s))
   bev_row.append(_titled(bev_tile(gt, tile), "ground truth"))
-  bev_strip = _hstack(bev_row)
+  bev_strip = _stack(bev_row, axis=1)
   rows = [camera_mosaic(images[:len(CAMERA_NAMES)], bev_strip.shape[1]), bev_strip, legend(bev_strip.shape[1])]
   if title:
     rows.insert(0, _titled(np.zeros((0, bev_strip.shape[1], 3), np.uint8), title))
-  return np.pad(_vstack(rows), ((PAD, PAD), (PAD, PAD), (0, 0)), constant_values=BACKGROUND)
+  return np.pad(_stack(rows, axis=0), ((PAD, PAD), (PAD, PAD), (0, 0)), constant_values=BACKGROUND)
 
 
 def write_png(path: str, rgb: np.ndarray) -> None:
