@@ -734,7 +734,8 @@ def _metadata(path):
 
 def main(argv=None):
   parser = argparse.ArgumentParser(description='Write the synthetic SurroundOcc-layout dataset of a config.')
-  parser.add_argument('--config', default='configs/synthetic_tiny.py')
+  import configs  # pylint: disable=import-outside-toplevel
+  parser.add_argument('--config', default=configs.DEFAULT)
   parser.add_argument('--root', default=None, help='output folder (default: the config\'s data.root)')
   parser.add_argument('--workers', type=int, default=None)
   args = parser.parse_args(argv)

@@ -38,7 +38,8 @@ def _data_cfg(config_path):
 
 def main(argv=None):
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument('--config', default='configs/synthetic_tiny.py', help='sizes (image, grid) come from here')
+  import configs  # pylint: disable=import-outside-toplevel
+  parser.add_argument('--config', default=configs.DEFAULT, help='sizes (image, grid) come from here')
   parser.add_argument('--root', default=None, help='data root (default: the config\'s data.root)')
   parser.add_argument('--split', default='train', choices=('train', 'val'))
   parser.add_argument('--index', type=int, default=0)
