@@ -18,8 +18,10 @@ from absl import flags
 from absl import logging
 from ml_collections import config_flags
 
+import configs
+
 _CONFIG = config_flags.DEFINE_config_file(
-    'config', os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs', 'synthetic_tiny.py'),
+    'config', configs.DEFAULT,
     'the config the checkpoint was trained with; override fields with --config.a.b=value.')
 _WORKDIR = flags.DEFINE_string('workdir', None, 'run folder holding checkpoints/ (default: config.workdir)')
 _SPLIT = flags.DEFINE_enum('split', 'val', ['train', 'val'], 'split to evaluate')

@@ -19,8 +19,10 @@ from absl import flags
 from absl import logging
 from ml_collections import config_flags
 
+import configs
+
 _CONFIG = config_flags.DEFINE_config_file(
-    'config', os.path.join(os.path.dirname(os.path.abspath(__file__)), 'configs', 'synthetic_tiny.py'),
+    'config', configs.DEFAULT,
     'ml_collections config file (get_config()); override fields with --config.a.b=value.')
 _RESUME = flags.DEFINE_bool('resume', False, "continue from the workdir's latest checkpoint")
 _DISTRIBUTED = flags.DEFINE_bool('distributed', False, 'call jax.distributed.initialize() (auto-detect)')
