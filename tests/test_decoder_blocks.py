@@ -110,3 +110,68 @@ def test_dwconv_cpu_path_equals_grouped_conv():
   g2 = jax.grad(lambda x, k: jnp.sum(jnp.sin(grouped(x, k))), (0, 1))(x, k)
   for a, b in zip(g1, g2):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4)
+
+
+def test_map_slabs_equals_one_call():
+  block = blocks.ConvBlock3d(4, mlp_ratio=2.0, rngs=nnx.Rngs(0))
+  fn = lambda m, v: m.fc2(jax.nn.gelu(m.fc1(m.norm(v))))
+  x = jnp.asarray(np.random.default_rng(3).normal(size=(2, 6, 3, 2, 4)), jnp.float32)
+  assert blocks._slab_size(6, 6, 7) == 1 and blocks._slab_size(6, 6, 13) == 2 and blocks._slab_size(6, 6, 1) == 1
+
+  def loss(m, x, chunk):
+    return jnp.sum(jnp.sin(blocks.map_slabs(lambda v: fn(m, v), x, chunk)))
+
+  grad = nnx.jit(nnx.grad(loss, argnums=(0, 1)), static_argnums=2)
+  ref = fn(block, x)
+  ref_g = grad(block, x, None)
+  for chunk in (7, 13):  # 6 slabs of 1 X slice, 3 slabs of 2
+    np.testing.assert_allclose(np.asarray(blocks.map_slabs(lambda v: fn(block, v), x, chunk)), np.asarray(ref),
+                               atol=1e-6)  # same per-voxel ops, fp32 ulps
+    for a, b in zip(jax.tree.leaves(grad(block, x, chunk)), jax.tree.leaves(ref_g)):
+      np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)  # sums over slabs reordered
+
+
+def test_chunked_decoder_equals_unchunked():
+  """mlp_chunk (ConvBlock3d MLP, PatchSplit, fusion norm, heads in slabs) changes no value or gradient."""
+  feats = [jnp.zeros((1, 6, 2, 3, 4))]
+
+  def run(chunk):
+    cfg = _conv_only_cfg('channel_dw')
+    cfg.mlp_chunk = chunk
+    dec = OccDecoder(cfg, feat_dim=4, num_levels=1, rngs=nnx.Rngs(0))
+    loss = lambda m: sum(jnp.mean(jnp.sin(l)) for l in m(feats, None)['logits'])
+    return nnx.jit(nnx.value_and_grad(loss))(dec)
+
+  (v0, g0), (v1, g1) = run(None), run(8)  # S1 4x4x2: 4 slabs of one X slice; S0 (4 voxels) in one call
+  np.testing.assert_allclose(float(v1), float(v0), rtol=1e-6)
+  for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)  # fp32 ulps
+
+
+def test_chunked_cross_block_equals_unchunked():
+  """CrossBlock's norm-FFN-norm in slabs (and PA-DA in query chunks): same output and gradients."""
+  from vggt_occ_jax.geometry.cameras import PinholeCamera
+  from vggt_occ_jax.geometry.voxels import voxel_centers
+  rng = np.random.default_rng(4)
+  k = np.broadcast_to(np.array([[20., 0, 16], [0, 20, 12], [0, 0, 1]], np.float32), (1, 2, 3, 3))
+  l2c = np.zeros((1, 2, 4, 4), np.float32)
+  l2c[0, :, 3, 3] = 1
+  l2c[0, 0, :3, :3] = [[1, 0, 0], [0, 0, -1], [0, 1, 0]]  # looks along +y
+  l2c[0, 1, :3, :3] = [[-1, 0, 0], [0, 0, -1], [0, -1, 0]]  # looks along -y
+  cam = PinholeCamera(jnp.asarray(k), jnp.asarray(l2c), image_hw=(24, 32))
+  grid = (4, 4, 2)
+  ref = jnp.asarray(voxel_centers(grid, (-10, -10, -2, 10, 10, 2)).reshape(1, -1, 3))
+  feats = [jnp.asarray(rng.normal(size=(1, 2, 3, 4, 8)), jnp.float32)]
+  x = jnp.asarray(rng.normal(size=(1, *grid, 8)), jnp.float32)
+
+  def run(chunk, query_chunk):
+    pada = dict(num_heads=2, num_points=2, query_chunk=query_chunk)
+    block = blocks.CrossBlock(8, num_levels=1, pada_cfg=pada, ffn_ratio=2.0, chunk=chunk, rngs=nnx.Rngs(0))
+    loss = lambda m, x: jnp.sum(jnp.sin(m(x, ref, feats, cam)))
+    return nnx.jit(nnx.value_and_grad(loss, argnums=(0, 1)))(block, x)
+
+  (v0, g0), (v1, g1) = run(None, None), run(8, 12)  # 4 slabs of one X slice; 3 query chunks
+  assert float(jnp.abs(g0[0]['attn']['value_proj']['kernel'][...]).max()) > 0  # the cameras see the voxels
+  np.testing.assert_allclose(float(v1), float(v0), rtol=1e-6)
+  for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0)):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-5, atol=1e-6)  # fp32, sums reordered

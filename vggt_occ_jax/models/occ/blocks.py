@@ -3,6 +3,8 @@
 - ``ConvBlock3d``: ConvNeXt-style depthwise-separable 3D block, x + MLP(LN(DWConv3d_k3(x))).
 - ``CrossBlock``: PA-DA cross-attention (residual inside) -> LN -> FFN (residual) -> LN, SurroundOcc's
   ('cross_attn', 'norm', 'ffn', 'norm') order, on voxel queries flattened in C order of (x, y, z).
+- ``map_slabs``: a per-voxel function over slabs of X slices (``lax.map``, each slab rematerialised), so that
+  the blocks' 4x-wide MLP hidden never exists for the whole volume (``chunk`` = voxels per slab).
 - ``PatchSplit``: Linear(C, 8 C') then depth-to-space 2x2x2 (child (dx, dy, dz) takes channel slice
   ``[(4 dx + 2 dy + dz) C', ...)``) and LayerNorm: the inverse of a 3D patch merging; every child gets its
   own projection of the parent feature, so the finer queries keep their position inside the parent.
@@ -38,11 +40,12 @@ def _pad1(x):
 def _shifted_sum(x: jax.Array, kernel: jax.Array) -> jax.Array:
   """Depthwise 3x3x3 'SAME' correlation as 27 shifted multiply-adds: x [B,X,Y,Z,C], kernel [3,3,3,C].
 
-  A fori_loop over the taps keeps one accumulator live (unrolled, XLA:CPU keeps every tap's product).
+  A fori_loop over the taps keeps one accumulator live (unrolled, XLA:CPU keeps every tap's product); it
+  starts from tap 0, not from zeros (XLA:CPU schedules a constant loop init far too early, a volume each).
   """
   xp, k = _pad1(x), kernel.reshape(27, -1)
   body = lambda t, acc: acc + _tap(xp, t, x.shape) * k[t]
-  return jax.lax.fori_loop(0, 27, body, jnp.zeros_like(x))
+  return jax.lax.fori_loop(1, 27, body, _tap(xp, 0, x.shape) * k[0])
 
 
 @jax.custom_vjp
@@ -95,18 +98,42 @@ def dwconv3d(dim: int, *, dtype, rngs: nnx.Rngs) -> DWConv3d:
   return DWConv3d(dim, dtype=dtype, rngs=rngs)
 
 
-class ConvBlock3d(nnx.Module):
-  """x + W2 GELU(W1 LN(DWConv3d(x))) on [B,X,Y,Z,C]."""
+def _slab_size(nx: int, per_slice: int, chunk: int) -> int:
+  """The largest divisor of nx with at most max(chunk, per_slice) voxels (per_slice voxels per X slice)."""
+  return max(d for d in range(1, nx + 1) if nx % d == 0 and d * per_slice <= max(chunk, per_slice))
 
-  def __init__(self, dim: int, *, mlp_ratio: float = 4.0, dtype=jnp.float32, rngs: nnx.Rngs):
+
+def map_slabs(fn, x: jax.Array, chunk: int | None) -> jax.Array:
+  """fn over x [B,X,Y,Z,C] in slabs of whole X slices of at most ``chunk`` voxels -> [B,X,Y,Z,C'].
+
+  fn must act on each voxel independently (LayerNorm, Linear, ...): then the result is fn(x). The slabs run
+  in a ``lax.map`` whose body is rematerialised, so fn's intermediates exist for one slab at a time in the
+  forward and the backward pass (a loop XLA cannot hoist). chunk None or >= X*Y*Z: one call of fn.
+  """
+  b, nx, ny, nz, c = x.shape
+  if chunk is None or chunk >= nx * ny * nz:
+    return fn(x)
+  s = _slab_size(nx, ny * nz, chunk)
+  slabs = jnp.moveaxis(x.reshape(b, nx // s, s, ny, nz, c), 1, 0)
+  out = jax.lax.map(jax.checkpoint(fn), slabs)
+  return jnp.moveaxis(out, 0, 1).reshape(b, nx, ny, nz, out.shape[-1])
+
+
+class ConvBlock3d(nnx.Module):
+  """x + W2 GELU(W1 LN(DWConv3d(x))) on [B,X,Y,Z,C]; the per-voxel LN-MLP runs in slabs of ``chunk`` voxels."""
+
+  def __init__(self, dim: int, *, mlp_ratio: float = 4.0, chunk: int | None = None, dtype=jnp.float32,
+               rngs: nnx.Rngs):
     hidden = int(dim * mlp_ratio)
+    self.chunk = chunk
     self.dw = dwconv3d(dim, dtype=dtype, rngs=rngs)
     self.norm = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
     self.fc1 = nnx.Linear(dim, hidden, dtype=dtype, rngs=rngs)
     self.fc2 = nnx.Linear(hidden, dim, dtype=dtype, rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
-    return x + self.fc2(jax.nn.gelu(self.fc1(self.norm(self.dw(x)))))
+    mlp = lambda y: self.fc2(jax.nn.gelu(self.fc1(self.norm(y))))
+    return x + map_slabs(mlp, self.dw(x), self.chunk)
 
 
 class FFN(nnx.Module):
@@ -121,26 +148,25 @@ class FFN(nnx.Module):
 
 
 class CrossBlock(nnx.Module):
-  """PA-DA cross-attention + norm + FFN + norm on a voxel volume.
+  """PA-DA cross-attention + norm + FFN + norm on a voxel volume (norm-FFN-norm in slabs of ``chunk`` voxels).
 
   ``__call__(x [B,X,Y,Z,C], ref_points [B,X*Y*Z,3] metric LiDAR frame, features: L x [B,N,h,w,C],
   camera with batch dims [B,N]) -> [B,X,Y,Z,C]``.
   """
 
-  def __init__(self, dim: int, *, num_levels: int, pada_cfg, ffn_ratio: float = 4.0, dtype=jnp.float32,
-               rngs: nnx.Rngs):
+  def __init__(self, dim: int, *, num_levels: int, pada_cfg, ffn_ratio: float = 4.0, chunk: int | None = None,
+               dtype=jnp.float32, rngs: nnx.Rngs):
     from vggt_occ_jax.models.occ.pada import PADA  # helper B's module
     kw = pada_cfg.to_dict() if hasattr(pada_cfg, 'to_dict') else dict(pada_cfg)
+    self.chunk = chunk
     self.attn = PADA(dim, num_levels=num_levels, dtype=dtype, rngs=rngs, **kw)
     self.norm1 = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
     self.ffn = FFN(dim, ratio=ffn_ratio, dtype=dtype, rngs=rngs)
     self.norm2 = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
 
   def __call__(self, x, ref_points, features: Sequence[jax.Array], camera):
-    shape = x.shape
-    q = x.reshape(shape[0], -1, shape[-1])
-    q = self.norm1(self.attn(q, ref_points, features, camera))
-    return self.norm2(self.ffn(q)).reshape(shape)
+    q = self.attn(x.reshape(x.shape[0], -1, x.shape[-1]), ref_points, features, camera)
+    return map_slabs(lambda v: self.norm2(self.ffn(self.norm1(v))), q.reshape(x.shape), self.chunk)
 
 
 def depth_to_space(x: jax.Array, out_dim: int) -> jax.Array:
@@ -151,15 +177,24 @@ def depth_to_space(x: jax.Array, out_dim: int) -> jax.Array:
 
 
 class PatchSplit(nnx.Module):
-  """[B,X,Y,Z,C] -> [B,2X,2Y,2Z,C']: Linear to 8 C', depth-to-space 2x2x2, LayerNorm."""
+  """[B,X,Y,Z,C] -> [B,2X,2Y,2Z,C']: Linear to 8 C', depth-to-space 2x2x2, LayerNorm.
 
-  def __init__(self, in_dim: int, out_dim: int, *, dtype=jnp.float32, rngs: nnx.Rngs):
-    self.out_dim = out_dim
+  The LayerNorm acts on each child's C' channels, so it runs before the depth-to-space, with the Linear, in
+  slabs of ``chunk`` coarse voxels x 8.
+  """
+
+  def __init__(self, in_dim: int, out_dim: int, *, chunk: int | None = None, dtype=jnp.float32,
+               rngs: nnx.Rngs):
+    self.out_dim, self.chunk = out_dim, chunk
     self.proj = nnx.Linear(in_dim, 8 * out_dim, dtype=dtype, rngs=rngs)
     self.norm = nnx.LayerNorm(out_dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
-    return self.norm(depth_to_space(self.proj(x), self.out_dim))
+    def children(v):  # [..., C] -> [..., 8 C'], each child normalised
+      y = self.proj(v)
+      return self.norm(y.reshape(*y.shape[:-1], 8, self.out_dim)).reshape(y.shape)
+    chunk = None if self.chunk is None else max(self.chunk // 8, 1)
+    return depth_to_space(map_slabs(children, x, chunk), self.out_dim)
 
 
 def _up_axis(x: jax.Array, axis: int) -> jax.Array:

@@ -6,7 +6,8 @@ ConvNeXt 3D block) and is fused with h_{s-1} (``fusion.Fusion``); every scale pr
 LayerNorm + Linear. Only scales with a 'cross' block read the image features.
 
 Config (``model.head``): dims, blocks, pada (num_heads, num_points, stage1..3), fusion, grid_size (finest,
-X Y Z), pc_range, and optional conv_mlp_ratio (4), ffn_ratio (4), gate_hidden (64), remat (False).
+X Y Z), pc_range, and optional conv_mlp_ratio (4), ffn_ratio (4), gate_hidden (64), remat (False), mlp_chunk
+(None; voxels per ``blocks.map_slabs`` slab of the per-voxel parts: block MLPs, PatchSplit, fusion norm, heads).
 """
 
 from collections.abc import Sequence
@@ -16,7 +17,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from vggt_occ_jax.geometry.voxels import voxel_centers
-from vggt_occ_jax.models.occ.blocks import ConvBlock3d, CrossBlock, PatchSplit
+from vggt_occ_jax.models.occ.blocks import ConvBlock3d, CrossBlock, PatchSplit, map_slabs
 from vggt_occ_jax.models.occ.fusion import Fusion
 
 PAPER_GRID = (200, 200, 16)
@@ -57,6 +58,7 @@ class OccDecoder(nnx.Module):
     self.grids = scale_grids(head_cfg.get('grid_size', PAPER_GRID), len(dims))
     self.pc_range = tuple(float(v) for v in head_cfg.get('pc_range', PAPER_RANGE))
     self.remat = bool(head_cfg.get('remat', False))
+    self.chunk = chunk = head_cfg.get('mlp_chunk', None)
     self.dtype = dtype
     self.kinds = blocks
     pada_cfg = head_cfg.get('pada', {})
@@ -67,18 +69,19 @@ class OccDecoder(nnx.Module):
       for kind in kinds:
         if kind == 'cross':
           layers.append(CrossBlock(dim, num_levels=num_levels, pada_cfg=pada_cfg,
-                                   ffn_ratio=head_cfg.get('ffn_ratio', 4.0), dtype=dtype, rngs=rngs))
+                                   ffn_ratio=head_cfg.get('ffn_ratio', 4.0), chunk=chunk, dtype=dtype, rngs=rngs))
         elif kind == 'conv':
-          layers.append(ConvBlock3d(dim, mlp_ratio=head_cfg.get('conv_mlp_ratio', 4.0), dtype=dtype, rngs=rngs))
+          layers.append(ConvBlock3d(dim, mlp_ratio=head_cfg.get('conv_mlp_ratio', 4.0), chunk=chunk, dtype=dtype,
+                                    rngs=rngs))
         else:
           raise ValueError(f'unknown block {kind!r}')
       scales.append(nnx.List(layers))
       needs_proj = 'cross' in kinds and feat_dim != dim
       feat_proj.append(nnx.Linear(feat_dim, dim, dtype=dtype, rngs=rngs) if needs_proj else None)
       if s:
-        splits.append(PatchSplit(dims[s - 1], dim, dtype=dtype, rngs=rngs))
+        splits.append(PatchSplit(dims[s - 1], dim, chunk=chunk, dtype=dtype, rngs=rngs))
         fusions.append(Fusion(head_cfg.get('fusion', 'channel_dw'), dims[s - 1], dim,
-                              gate_hidden=head_cfg.get('gate_hidden', 64), dtype=dtype, rngs=rngs))
+                              gate_hidden=head_cfg.get('gate_hidden', 64), chunk=chunk, dtype=dtype, rngs=rngs))
       heads.append(Head(dim, num_classes, dtype=dtype, rngs=rngs))
     self.scales, self.splits, self.fusions = nnx.List(scales), nnx.List(splits), nnx.List(fusions)
     self.feat_proj, self.heads = nnx.List(feat_proj), nnx.List(heads)
@@ -111,7 +114,7 @@ class OccDecoder(nnx.Module):
         h, gate = self.fusions[s - 1](prev, h)
         if gate is not None:
           gates.append(gate.astype(jnp.float32))
-      logits.append(self.heads[s](h))
+      logits.append(map_slabs(self.heads[s], h, self.chunk))
     out = dict(logits=logits)
     if return_gates:
       out['gates'] = gates

@@ -9,13 +9,14 @@
 - 'unet':       h = LayerNorm(Conv3d_k3(ConvTranspose3d_k2s2(h_prev) + h_curr))  (SurroundOcc style)
 Proj = Linear(Cc, Cf) at the coarse resolution (before upsampling); Up = trilinear x2 (blocks.upsample2x).
 The gate is computed and returned at the coarse resolution ([B,X,Y,Z,1 or Cf], None without a gate).
+'channel_dw''s LayerNorm runs in slabs of ``chunk`` voxels (``blocks.map_slabs``).
 """
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
-from vggt_occ_jax.models.occ.blocks import dwconv3d, upsample2x
+from vggt_occ_jax.models.occ.blocks import dwconv3d, map_slabs, upsample2x
 
 VARIANTS = ('none', 'add', 'scalar', 'channel', 'channel_dw', 'unet')
 
@@ -23,10 +24,10 @@ VARIANTS = ('none', 'add', 'scalar', 'channel', 'channel_dw', 'unet')
 class Fusion(nnx.Module):
 
   def __init__(self, variant: str, coarse_dim: int, fine_dim: int, *, gate_hidden: int = 64,
-               dtype=jnp.float32, rngs: nnx.Rngs):
+               chunk: int | None = None, dtype=jnp.float32, rngs: nnx.Rngs):
     if variant not in VARIANTS:
       raise ValueError(f'fusion {variant!r} not in {VARIANTS}')
-    self.variant = variant
+    self.variant, self.chunk = variant, chunk
     lin = lambda i, o: nnx.Linear(i, o, dtype=dtype, rngs=rngs)
     if variant in ('add', 'scalar', 'channel', 'channel_dw'):
       self.proj = lin(coarse_dim, fine_dim)
@@ -57,5 +58,5 @@ class Fusion(nnx.Module):
     g = upsample2x(gate)
     h = h_curr + g * (coarse - h_curr)  # = g * coarse + (1 - g) * h_curr
     if v == 'channel_dw':
-      h = self.norm(self.smooth(h))
+      h = map_slabs(self.norm, self.smooth(h), self.chunk)
     return h, gate
