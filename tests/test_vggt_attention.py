@@ -1,6 +1,7 @@
 """Numerics of every attention implementation against the fp32 reference."""
 
 import jax
+from jax.test_util import check_grads
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -73,3 +74,25 @@ def test_implementation_context_sets_default():
     hlo = jax.jit(attn.attention).lower(q, k, v).as_text()
   assert "while" not in hlo  # the reference has no query-block loop
   assert "while" in jax.jit(lambda a, b, c: attn.attention_chunked(a, b, c, block=8)).lower(q, k, v).as_text()
+
+
+@pytest.mark.parametrize("block", [8, 1000])
+@pytest.mark.parametrize("shape", SHAPES[:2], ids=str)
+def test_chunked_gradients_match_reference(shape, block):
+  q, k, v = _qkv(shape, seed=2)
+  w = jax.random.normal(jax.random.key(3), shape)
+  loss = lambda f: (lambda a, b, c: jnp.sum(w * f(a, b, c)))
+  got = jax.jit(jax.grad(loss(lambda a, b, c: attn.attention_chunked(a, b, c, block=block)), (0, 1, 2)))(q, k, v)
+  want = jax.grad(loss(attn.attention_reference), (0, 1, 2))(q, k, v)
+  for g, r in zip(got, want):
+    # fp32 rounding of the recomputed probabilities against autodiff of the reference: ~1e-5 of |grad| ~ 10.
+    np.testing.assert_allclose(g, r, atol=2e-4 * float(jnp.abs(r).max()))
+
+
+def test_chunked_check_grads_float64():
+  with jax.enable_x64(True):
+    q, k, v = (x.astype(jnp.float64) for x in _qkv((1, 19, 2, 8), seed=4))
+    f = lambda a, b, c: attn.attention_chunked(a, b, c, block=8)
+    assert f(q, k, v).dtype == jnp.float64
+    # float64 end to end (the VJP's probabilities too): finite differences agree to ~1e-7.
+    check_grads(f, (q, k, v), order=1, modes=("rev",), atol=1e-6, rtol=1e-6)

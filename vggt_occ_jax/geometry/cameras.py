@@ -52,9 +52,12 @@ class _Camera:
   def to_camera(self, points: jax.Array) -> jax.Array:
     """LiDAR-frame points [*C', *R, 3] -> camera-frame points [*C, *R, 3]."""
     extra = self._extra_dims(points)
-    rot = _expand(self.lidar2cam[..., :3, :3], 2, extra)
-    trans = _expand(self.lidar2cam[..., :3, 3], 1, extra)
-    return jnp.sum(rot * points[..., None, :], axis=-1) + trans
+    m = _expand(self.lidar2cam, 2, extra)
+    # Written out per component: a multiply + reduce over the 3-vector becomes a tiny-matrix batched dot
+    # that runs ~10x slower on CPU than these elementwise multiply-adds.
+    xyz = [points[..., i] for i in range(3)]
+    return jnp.stack([m[..., r, 0] * xyz[0] + m[..., r, 1] * xyz[1] + m[..., r, 2] * xyz[2] + m[..., r, 3]
+                      for r in range(3)], axis=-1)
 
   def project(self, points: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """points [*C', *R, 3] LiDAR frame -> (uv [*C, *R, 2] normalised by (W, H), depth [*C, *R], valid bool).

@@ -5,6 +5,8 @@ Gradient accumulation is not an optax wrapper here: the train step averages the 
 and the schedule counts optimizer steps.
 """
 
+import jax
+import jax.numpy as jnp
 import ml_collections
 import optax
 
@@ -19,8 +21,27 @@ def lr_schedule(train_cfg: ml_collections.ConfigDict) -> optax.Schedule:
       end_value=train_cfg.end_lr)
 
 
+def global_norm(tree) -> jax.Array:
+  """sqrt(sum of squares) over every leaf, behind an optimization barrier.
+
+  Without the barrier XLA fuses the 300-leaf reduction chain into each per-leaf update kernel, which made
+  the tiny train step's compile 5x slower (136 s against 27 s for its gradient alone) and recomputes it.
+  """
+  return jax.lax.optimization_barrier(optax.tree.norm(tree))
+
+
+def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
+  """``optax.clip_by_global_norm`` (g * max_norm / |g| when |g| >= max_norm) with the norm computed once."""
+  def update(updates, state, params=None):
+    del params
+    norm = global_norm(updates)
+    scale = jnp.where(norm < max_norm, 1.0, max_norm / norm)
+    return jax.tree.map(lambda g: g * scale.astype(g.dtype), updates), state
+  return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
+
+
 def make_optimizer(train_cfg: ml_collections.ConfigDict) -> optax.GradientTransformation:
   """clip_by_global_norm(clip_norm) -> AdamW(schedule, weight_decay) on every trainable param (torch default)."""
   return optax.chain(
-      optax.clip_by_global_norm(train_cfg.clip_norm),
+      clip_by_global_norm(train_cfg.clip_norm),
       optax.adamw(lr_schedule(train_cfg), b1=0.9, b2=0.999, eps=1e-8, weight_decay=train_cfg.weight_decay))

@@ -16,7 +16,7 @@ import optax
 from flax import nnx
 
 from vggt_occ_jax.train import state as state_lib
-from vggt_occ_jax.train.optimizer import lr_schedule
+from vggt_occ_jax.train.optimizer import global_norm, lr_schedule
 
 # objective(model, batch, rng) -> (scalar loss, dict of scalar terms); batch holds device arrays.
 Objective = Callable[[nnx.Module, dict[str, jax.Array], jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
@@ -86,7 +86,8 @@ def make_train_step(graphdef: nnx.GraphDef, objective: Objective, tx: optax.Grad
       (loss, terms, rest, grads), _ = jax.lax.scan(body, carry0, (micro, jnp.arange(accum)))
       loss, terms, grads = jax.tree.map(lambda x: x / accum, (loss, terms, grads))
 
-    finite = jnp.isfinite(loss) & all_finite(grads)
+    grad_norm = global_norm(grads)  # non-finite when any gradient is
+    finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     ema = state_lib.ema_update(state.ema, params, state_lib.ema_decay_at(
@@ -98,7 +99,7 @@ def make_train_step(graphdef: nnx.GraphDef, objective: Objective, tx: optax.Grad
         ema=keep(ema, state.ema), rest=keep(rest, state.rest), nonfinite=nonfinite,
         skipped=state.skipped + (~finite).astype(jnp.int32))
     metrics = dict(
-        loss=loss, **{f'loss/{k}': v for k, v in terms.items()}, grad_norm=optax.tree.norm(grads),
+        loss=loss, **{f'loss/{k}': v for k, v in terms.items()}, grad_norm=grad_norm,
         lr=schedule(state.step - state.skipped), finite=finite.astype(jnp.int32), nonfinite=nonfinite,
         skipped=new_state.skipped)
     return new_state, metrics

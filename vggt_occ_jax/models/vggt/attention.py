@@ -10,6 +10,8 @@ Implementations (``impl``):
   output instead of the [n, N] probabilities. Only one ~8 MB block of logits is live at a time (no
   [N, N] round trips through DRAM, O(n N) memory): on 2 CPU cores ~2.7x faster than ``"reference"`` at
   3486 tokens (global, 6 heads) and ~1.6x at 581 (bench/attention.py); exact up to fp32 rounding.
+  Its VJP is hand-written (flash-attention style): only q, k, v, the output and the per-query logsumexp
+  are kept, and the backward recomputes each block's probabilities (float64 inputs compute in float64).
 - ``"cudnn"``: ``jax.nn.dot_product_attention(implementation="cudnn")`` (GPU, fp16/bf16).
 - ``"auto"`` (default): cudnn on GPU for half-precision inputs, otherwise chunked.
 
@@ -19,10 +21,10 @@ benchmarks and tests to compare implementations inside whole models).
 
 import contextlib
 import contextvars
+import functools
 import math
 
 import jax
-from jax import lax
 import jax.numpy as jnp
 
 # Bytes of fp32 logits per query block ([B, heads, n, N]): 5-11 MB measured alike on CPU, >= 21 MB slower.
@@ -50,13 +52,87 @@ def attention_reference(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
   return jnp.einsum("bhqk,bkhd->bqhd", probs, v, preferred_element_type=jnp.float32).astype(q.dtype)
 
 
-def _softmax_av(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-  """softmax(q k^T) v on heads-first [B, H, n, hd] x [B, H, N, hd] with q pre-scaled -> fp32."""
-  s = jnp.einsum("bhqd,bhkd->bhqk", q, k, preferred_element_type=jnp.float32)
-  p = jnp.exp(s - jnp.max(s, axis=-1, keepdims=True))
+def _acc(dtype) -> jnp.dtype:
+  """Accumulation / softmax dtype: float32, or float64 for float64 inputs."""
+  return jnp.promote_types(dtype, jnp.float32)
+
+
+def _block_forward(q: jax.Array, k: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Heads-first q [B, H, n, hd] (pre-scaled), k, v [B, H, N, hd] -> (softmax(q k^T) v, logsumexp [B, H, n]).
+
+  Both results in the accumulation dtype; the normalisation is applied to the [n, hd] output.
+  """
+  acc = _acc(q.dtype)
+  s = jnp.einsum("bhqd,bhkd->bhqk", q, k, preferred_element_type=acc)
+  m = jnp.max(s, axis=-1, keepdims=True)
+  p = jnp.exp(s - m)
   denom = jnp.sum(p, axis=-1, keepdims=True)
-  out = jnp.einsum("bhqk,bhkd->bhqd", p.astype(v.dtype), v, preferred_element_type=jnp.float32)
-  return out / denom
+  out = jnp.einsum("bhqk,bhkd->bhqd", p.astype(v.dtype), v, preferred_element_type=acc)
+  return out / denom, (m + jnp.log(denom))[..., 0]
+
+
+def _block_backward(q, k, v, out, lse, dout):
+  """Gradients of one query block: (dq [B, H, n, hd], dk, dv [B, H, N, hd]) in the accumulation dtype.
+
+  p = exp(q k^T - lse) is recomputed; ds = p * (dout v^T - rowsum(dout * out)).
+  """
+  acc = _acc(q.dtype)
+  p = jnp.exp(jnp.einsum("bhqd,bhkd->bhqk", q, k, preferred_element_type=acc) - lse[..., None])
+  dv = jnp.einsum("bhqk,bhqd->bhkd", p.astype(v.dtype), dout.astype(v.dtype), preferred_element_type=acc)
+  dp = jnp.einsum("bhqd,bhkd->bhqk", dout.astype(v.dtype), v, preferred_element_type=acc)
+  delta = jnp.sum(dout.astype(acc) * out, axis=-1, keepdims=True)
+  ds = (p * (dp - delta)).astype(q.dtype)
+  dq = jnp.einsum("bhqk,bhkd->bhqd", ds, k, preferred_element_type=acc)
+  dk = jnp.einsum("bhqk,bhqd->bhkd", ds, q, preferred_element_type=acc)
+  return dq, dk, dv
+
+
+def _blocks(x: jax.Array, block: int) -> jax.Array:
+  """[B, H, n, hd] -> [num_blocks, B, H, block, hd], zero-padded queries."""
+  b, h, n, d = x.shape
+  num = -(-n // block)
+  x = jnp.pad(x, ((0, 0), (0, 0), (0, num * block - n), (0, 0)))
+  return jnp.moveaxis(x.reshape(b, h, num, block, d), 2, 0)
+
+
+def _unblocks(x: jax.Array, n: int) -> jax.Array:
+  """[num_blocks, B, H, block, hd] -> [B, H, n, hd]."""
+  x = jnp.moveaxis(x, 0, 2)
+  return x.reshape(*x.shape[:2], -1, x.shape[-1])[:, :, :n]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
+def _blocked(q: jax.Array, k: jax.Array, v: jax.Array, block: int) -> jax.Array:
+  return _blocked_fwd(q, k, v, block)[0]
+
+
+def _blocked_fwd(q, k, v, block):
+  """lax.map over query blocks; keeps (q, k, v, out, lse) for the backward, never the [n, N] probabilities."""
+  n = q.shape[2]
+  out, lse = jax.lax.map(lambda qi: _block_forward(qi, k, v), _blocks(q, block))
+  out, lse = _unblocks(out, n), _unblocks(lse[..., None], n)[..., 0]
+  out = out.astype(q.dtype)
+  return out, (q, k, v, out, lse)
+
+
+def _blocked_bwd(block, res, dout):
+  """Scan over query blocks: dq per block, dk / dv accumulated in the carry (flash-attention backward)."""
+  q, k, v, out, lse = res
+  n = q.shape[2]
+  acc = _acc(q.dtype)
+
+  def body(carry, xs):
+    dq, dk, dv = _block_backward(*xs[:1], k, v, *xs[1:])
+    return (carry[0] + dk, carry[1] + dv), dq
+
+  xs = (_blocks(q, block), _blocks(out.astype(acc), block), _blocks(lse[..., None], block)[..., 0],
+        _blocks(dout, block))
+  zeros = jnp.zeros(k.shape, acc)
+  (dk, dv), dq = jax.lax.scan(body, (zeros, zeros), xs)
+  return _unblocks(dq, n).astype(q.dtype), dk.astype(k.dtype), dv.astype(v.dtype)
+
+
+_blocked.defvjp(_blocked_fwd, _blocked_bwd)
 
 
 def _query_block(batch_heads: int, n: int, block_bytes: int) -> int:
@@ -71,17 +147,9 @@ def attention_chunked(q: jax.Array, k: jax.Array, v: jax.Array, *, block: int | 
   b, n, h, d = q.shape
   dtype = q.dtype
   qt, kt, vt = (x.transpose(0, 2, 1, 3) for x in (q, k, v))
-  qt = (qt.astype(jnp.float32) * (1.0 / math.sqrt(d))).astype(dtype)
-  block = block or _query_block(b * h, k.shape[1], _BLOCK_BYTES)
-  if block >= n:
-    out = _softmax_av(qt, kt, vt)
-  else:
-    num_blocks = -(-n // block)
-    qt = jnp.pad(qt, ((0, 0), (0, 0), (0, num_blocks * block - n), (0, 0)))
-    qb = jnp.moveaxis(qt.reshape(b, h, num_blocks, block, d), 2, 0)
-    out = lax.map(lambda qi: _softmax_av(qi, kt, vt), qb)
-    out = jnp.moveaxis(out, 0, 2).reshape(b, h, num_blocks * block, d)[:, :, :n]
-  return out.transpose(0, 2, 1, 3).astype(dtype)
+  qt = (qt.astype(_acc(dtype)) * (1.0 / math.sqrt(d))).astype(dtype)
+  block = min(block or _query_block(b * h, k.shape[1], _BLOCK_BYTES), n)
+  return _blocked(qt, kt, vt, block).transpose(0, 2, 1, 3)
 
 
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, impl: str | None = None) -> jax.Array:
