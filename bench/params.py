@@ -1,8 +1,9 @@
 """Parameter counts of VGGT-Occ at the paper config (abstract: nnx.eval_shape, nothing allocated).
 
-Trainable = neck + decoder (PA-DA inside its cross blocks); the frozen encoder separately. The DPT neck
-module mirrors VGGT's depth_head (so its checkpoint loads), but the pyramid only uses layer4_rn and
-refinenet4/3/2: the parameters that never receive a gradient are listed apart.
+Trainable = trainable_filter: neck + decoder (PA-DA inside its cross blocks); the frozen encoder separately.
+The DPT neck module mirrors VGGT's depth_head (so its checkpoint loads), but the pyramid only uses layer4_rn and
+refinenet4/3/2: the parts it never reads (model.NECK_UNUSED) are frozen, outside the trainable count, and
+listed apart.
 
   python bench/params.py
 """
@@ -16,7 +17,7 @@ import jax
 from flax import nnx
 
 from configs import surroundocc_nuscenes
-from vggt_occ_jax.models.occ.model import VGGTOcc, trainable_filter
+from vggt_occ_jax.models.occ.model import NECK_UNUSED, VGGTOcc, trainable_filter, unused_neck
 
 
 def count(tree) -> int:
@@ -33,18 +34,15 @@ def main():
                    for b, k in zip(scale, kinds) if k == 'cross')
   conv = sum(p(b) for scale, kinds in zip(dec.scales, dec.kinds) for b, k in zip(scale, kinds) if k == 'conv')
   neck = model.neck
-  sc = neck.scratch
-  unused = {'projects[0]': p(neck.projects[0]), 'resize_layers[0]': p(neck.resize_layers[0]),
-            'scratch.layer1_rn': p(sc.layer1_rn), 'scratch.refinenet1': p(sc.refinenet1)}
-  for name in ('output_conv1', 'output_conv2'):
-    if hasattr(sc, name):
-      unused[f'scratch.{name}'] = p(getattr(sc, name))
+  under = lambda q: lambda path, _: tuple(path[:1 + len(q)]) == ('neck', *q)
+  unused = {'.'.join(map(str, q)): count(nnx.state(model, nnx.All(nnx.Param, under(q)))) for q in NECK_UNUSED}
+  assert sum(unused.values()) == count(nnx.state(model, nnx.All(nnx.Param, unused_neck)))
   trainable = count(nnx.state(model, trainable_filter(cfg)))
   neck_total = p(neck)
   out = dict(
       bench='params', config='configs/surroundocc_nuscenes.py',
       trainable=trainable, trainable_M=trainable / 1e6,
-      trainable_used_M=(trainable - sum(unused.values())) / 1e6,
+      neck_unused_frozen_M=sum(unused.values()) / 1e6,
       frozen_encoder=p(model.encoder), frozen_encoder_M=p(model.encoder) / 1e6,
       paper_trainable_M=41.0,
       breakdown_M=dict(

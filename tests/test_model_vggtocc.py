@@ -7,7 +7,7 @@ import pytest
 from flax import nnx
 
 from configs import synthetic_tiny
-from vggt_occ_jax.models.occ.model import VGGTOcc, trainable_filter
+from vggt_occ_jax.models.occ.model import VGGTOcc, trainable_filter, unused_neck
 
 H, W = 28, 42  # 2 x 3 patches
 
@@ -62,13 +62,20 @@ def test_forward_grads_frozen_encoder(model):
   cross = grads['decoder']['scales'][0][0]['attn']
   assert any(float(jnp.abs(g).max()) > 0 for g in jax.tree.leaves(cross))  # PA-DA sees the features
   assert all(np.isfinite(np.asarray(g)).all() for g in jax.tree.leaves(grads))
+  # The neck parameters with no gradient are exactly those trainable_filter leaves out (NECK_UNUSED).
+  for path, g in nnx.to_flat_state(nnx.state(grads['neck'])):
+    assert (float(jnp.abs(g[...]).max()) == 0) == unused_neck(('neck', *path), None), path
 
 
-def test_trainable_filter_excludes_frozen_encoder(model):
+def test_trainable_filter_excludes_frozen_encoder_and_unused_neck(model):
   n = lambda f: sum(x.size for x in jax.tree.leaves(nnx.state(model, f)))
   enc = sum(x.size for x in jax.tree.leaves(nnx.state(model.encoder, nnx.Param)))
-  assert enc > 0 and n(trainable_filter(_cfg())) == n(nnx.Param) - enc
-  assert n(trainable_filter(_cfg(frozen=False))) == n(nnx.Param)
+  unused = n(nnx.All(nnx.Param, unused_neck))
+  assert enc > 0 and unused > 0 and n(trainable_filter(_cfg())) == n(nnx.Param) - enc - unused
+  assert n(trainable_filter(_cfg(frozen=False))) == n(nnx.Param) - unused
+  trained = nnx.state(model, trainable_filter(_cfg()))
+  assert 'scratch' in trained['neck'] and 'refinenet1' not in trained['neck']['scratch']
+  assert set(trained['neck']['projects']) == {1, 2, 3}
 
 
 @pytest.mark.parametrize('kind,t,dtype', [('vggt', 2, 'float32'), ('dinov2', 1, 'bfloat16')])

@@ -28,11 +28,24 @@ def aggregator_config(enc_cfg) -> AggregatorConfig:
   return AggregatorConfig(**kw)
 
 
+# Parts of the DPT neck that DPTHead.pyramid never reads (it stops at refinenet2; layer 0's projection feeds only
+# layer1_rn / refinenet1 / the output convs). They stay in the model, so that depth_head weights load, but frozen.
+NECK_UNUSED = (('projects', 0), ('resize_layers', 0), ('scratch', 'layer1_rn'), ('scratch', 'refinenet1'),
+               ('scratch', 'output_conv1'), ('scratch', 'output_conv2'))
+
+
+def unused_neck(path, _) -> bool:
+  """nnx filter: the neck parameters under NECK_UNUSED (paths of the whole VGGTOcc)."""
+  return path[:1] == ('neck',) and any(tuple(path[1:1 + len(p)]) == p for p in NECK_UNUSED)
+
+
 def trainable_filter(model_cfg):
-  """nnx filter of the trained parameters: every Param, minus the encoder's when it is frozen."""
+  """nnx filter of the trained parameters: every Param but the unused neck parts (no gradient, no optimizer
+  state, no weight decay) and, when it is frozen, the encoder."""
+  trained = nnx.All(nnx.Param, nnx.Not(unused_neck))
   if model_cfg.encoder.get('frozen', True):
-    return nnx.All(nnx.Param, nnx.Not(nnx.PathContains('encoder')))
-  return nnx.Param
+    return nnx.All(trained, nnx.Not(nnx.PathContains('encoder')))
+  return trained
 
 
 class VGGTOcc(nnx.Module):
