@@ -5,8 +5,11 @@ Batch 1, 6 cameras at 378x672 (27x48 patches), random encoder tokens for the 4 c
 50x50x4 / 100x100x8 / 200x200x16. Parameters are random (values do not change the cost). Each (dtype, mode)
 runs in a fresh subprocess so its peak RSS is its own; median of --runs timed runs after one warm-up.
 
-  python bench/head.py [--runs 3] [--query-chunk 10000] [--configs float32:fwd,float32:fwdbwd,...]
+  python bench/head.py [--runs 3] [--query-chunk N] [--mlp-chunk N] [--configs float32:fwd,float32:fwdbwd,...]
 
+The memory switches (head.pada.query_chunk, head.mlp_chunk, head.remat) default to the paper config's. The
+loss is the mean squared logit: a loss linear in the logits would give a constant cotangent, and XLA would then
+compute the heads' backward from the parameters alone at the start of the program (and keep it live).
 Before running, each config is compiled and its XLA temp-buffer size checked against --max-temp-gb (the
 machine is shared: 24 GB); the compiled FLOP count is reported too.
 """
@@ -24,7 +27,8 @@ import time
 PATCH_HW = (27, 48)
 
 
-def child(dtype_name: str, mode: str, runs: int, query_chunk: int, max_temp_gb: float, remat: bool):
+def child(dtype_name: str, mode: str, runs: int, query_chunk: int | None, mlp_chunk: int | None, max_temp_gb: float,
+          remat: bool):
   import jax
   import jax.numpy as jnp
   import numpy as np
@@ -35,8 +39,11 @@ def child(dtype_name: str, mode: str, runs: int, query_chunk: int, max_temp_gb: 
 
   cfg = surroundocc_nuscenes.get_config().model
   cfg.dtype = dtype_name
-  cfg.head.pada.query_chunk = query_chunk or None
-  cfg.head.remat = remat
+  if query_chunk is not None:
+    cfg.head.pada.query_chunk = query_chunk or None
+  if mlp_chunk is not None:
+    cfg.head.mlp_chunk = mlp_chunk or None
+  cfg.head.remat = cfg.head.remat or remat
   dtype = DTYPES[dtype_name]
   h, w = 14 * PATCH_HW[0], 14 * PATCH_HW[1]
   dim_in = 2 * cfg.encoder.embed_dim
@@ -62,7 +69,7 @@ def child(dtype_name: str, mode: str, runs: int, query_chunk: int, max_temp_gb: 
   def loss(st, tokens, k, l2c):
     neck, dec = nnx.merge(graphdef, st)
     out = run_head(neck, dec, tokens, 5, (h, w), k, l2c)
-    return sum(jnp.mean(l) for l in out['logits'])
+    return sum(jnp.mean(jnp.square(l)) for l in out['logits'])
 
   t0 = time.perf_counter()
   fn = jax.jit(loss if mode == 'fwd' else jax.grad(loss)).lower(state, tokens, k, l2c).compile()
@@ -71,7 +78,8 @@ def child(dtype_name: str, mode: str, runs: int, query_chunk: int, max_temp_gb: 
   temp_gb = getattr(mem, 'temp_size_in_bytes', 0) / 2 ** 30
   cost = fn.cost_analysis()
   cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-  info = dict(dtype=dtype_name, mode=mode, remat=remat, compile_s=compile_s, xla_temp_gb=temp_gb,
+  info = dict(dtype=dtype_name, mode=mode, remat=cfg.head.remat, query_chunk=cfg.head.pada.query_chunk,
+              mlp_chunk=cfg.head.mlp_chunk, compile_s=compile_s, xla_temp_gb=temp_gb,
               xla_gflops=float(cost.get('flops', 0)) / 1e9)
   if temp_gb > max_temp_gb:
     print(json.dumps(dict(info, skipped=f'XLA temp buffers {temp_gb:.1f} GB > --max-temp-gb {max_temp_gb}')))
@@ -91,7 +99,8 @@ def child(dtype_name: str, mode: str, runs: int, query_chunk: int, max_temp_gb: 
 def main():
   ap = argparse.ArgumentParser()
   ap.add_argument('--runs', type=int, default=3)
-  ap.add_argument('--query-chunk', type=int, default=10000)
+  ap.add_argument('--query-chunk', type=int, default=None, help="PA-DA queries per chunk (0: all; default: config's)")
+  ap.add_argument('--mlp-chunk', type=int, default=None, help="voxels per per-voxel slab (0: all; default: config's)")
   ap.add_argument('--configs', default='float32:fwd,float32:fwdbwd,bfloat16:fwd,bfloat16:fwdbwd')
   ap.add_argument('--timeout', type=int, default=900)
   ap.add_argument('--max-temp-gb', type=float, default=16.0, help='skip running a config whose XLA buffers exceed this')
@@ -100,12 +109,13 @@ def main():
   a = ap.parse_args()
   if a.child:
     dtype, mode = a.child.split(':')
-    child(dtype, mode, a.runs, a.query_chunk, a.max_temp_gb, a.remat)
+    child(dtype, mode, a.runs, a.query_chunk, a.mlp_chunk, a.max_temp_gb, a.remat)
     return
   results = []
   for conf in a.configs.split(','):
-    cmd = [sys.executable, __file__, '--child', conf, '--runs', str(a.runs), '--query-chunk', str(a.query_chunk),
-           '--max-temp-gb', str(a.max_temp_gb)] + (['--remat'] if a.remat else [])
+    chunks = [f'--{k}={v}' for k, v in (('query-chunk', a.query_chunk), ('mlp-chunk', a.mlp_chunk)) if v is not None]
+    cmd = [sys.executable, __file__, '--child', conf, '--runs', str(a.runs), '--max-temp-gb', str(a.max_temp_gb),
+           *chunks] + (['--remat'] if a.remat else [])
     try:
       r = subprocess.run(cmd, capture_output=True, text=True, timeout=a.timeout, check=False)
       lines = [l for l in r.stdout.splitlines() if l.startswith('{')]
@@ -114,7 +124,7 @@ def main():
       results.append(dict(config=conf, error=f'timeout {a.timeout}s'))
   print(json.dumps(dict(
       bench='head', what='DPT neck + PA-DA decoder, paper config, batch 1, 6 cameras 378x672, random encoder tokens',
-      query_chunk=a.query_chunk, remat=a.remat, results=results,
+      results=results,
       machine=dict(processor=platform.processor(), cpu_count=os.cpu_count(), loadavg=os.getloadavg()),
   ), indent=1))
 

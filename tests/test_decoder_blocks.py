@@ -124,7 +124,7 @@ def test_map_slabs_equals_one_call():
   grad = nnx.jit(nnx.grad(loss, argnums=(0, 1)), static_argnums=2)
   ref = fn(block, x)
   ref_g = grad(block, x, None)
-  for chunk in (7, 13):  # 6 slabs of 1 X slice, 3 slabs of 2
+  for chunk in (7, 25):  # 12 voxels per X index (2 samples): 6 slabs of 1 X slice, 3 slabs of 2
     np.testing.assert_allclose(np.asarray(blocks.map_slabs(lambda v: fn(block, v), x, chunk)), np.asarray(ref),
                                atol=1e-6)  # same per-voxel ops, fp32 ulps
     for a, b in zip(jax.tree.leaves(grad(block, x, chunk)), jax.tree.leaves(ref_g)):

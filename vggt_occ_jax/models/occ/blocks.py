@@ -99,21 +99,21 @@ def dwconv3d(dim: int, *, dtype, rngs: nnx.Rngs) -> DWConv3d:
 
 
 def _slab_size(nx: int, per_slice: int, chunk: int) -> int:
-  """The largest divisor of nx with at most max(chunk, per_slice) voxels (per_slice voxels per X slice)."""
+  """The largest divisor of nx with at most max(chunk, per_slice) voxels (per_slice voxels per X index)."""
   return max(d for d in range(1, nx + 1) if nx % d == 0 and d * per_slice <= max(chunk, per_slice))
 
 
 def map_slabs(fn, x: jax.Array, chunk: int | None) -> jax.Array:
-  """fn over x [B,X,Y,Z,C] in slabs of whole X slices of at most ``chunk`` voxels -> [B,X,Y,Z,C'].
+  """fn over x [B,X,Y,Z,C] in slabs of whole X slices, at most ``chunk`` voxels (the batch's) each -> [B,X,Y,Z,C'].
 
   fn must act on each voxel independently (LayerNorm, Linear, ...): then the result is fn(x). The slabs run
   in a ``lax.map`` whose body is rematerialised, so fn's intermediates exist for one slab at a time in the
   forward and the backward pass (a loop XLA cannot hoist). chunk None or >= X*Y*Z: one call of fn.
   """
   b, nx, ny, nz, c = x.shape
-  if chunk is None or chunk >= nx * ny * nz:
+  if chunk is None or chunk >= b * nx * ny * nz:
     return fn(x)
-  s = _slab_size(nx, ny * nz, chunk)
+  s = _slab_size(nx, b * ny * nz, chunk)
   slabs = jnp.moveaxis(x.reshape(b, nx // s, s, ny, nz, c), 1, 0)
   out = jax.lax.map(jax.checkpoint(fn), slabs)
   return jnp.moveaxis(out, 0, 1).reshape(b, nx, ny, nz, out.shape[-1])
