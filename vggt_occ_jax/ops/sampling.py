@@ -9,6 +9,9 @@ Implementation: every sample becomes 4 (row index, weight) taps into the flatten
 gathers their rows and accumulates the weighted sum. No one-hot matrices, no [samples, channels] tensor: memory
 is linear in the number of samples (indices and weights) plus the output. Derivatives with
 respect to value (a scatter-add), locations (through the bilinear weights) and weights come from autodiff.
+The gathers are vmapped over the batch (rows index one sample's map), so a batch-sharded value and its
+samples stay on their device under SPMD (a gather from a flattened [B * rows] table would be computed
+against the whole batch and all-reduced).
 """
 
 from collections.abc import Sequence
@@ -72,8 +75,7 @@ def bilinear_sample(image: jax.Array, locations: jax.Array) -> jax.Array:
   """image [B, H, W, C], locations [B, ..., 2] (x, y) in [0, 1] -> [B, ..., C] (grid_sample semantics)."""
   b, h, w, c = image.shape
   index, weight = _bilinear_taps(locations, h, w)
-  batch = jnp.arange(b, dtype=jnp.int32).reshape((b,) + (1,) * (index.ndim - 1))
-  return _gather_weighted(image.reshape(b * h * w, c), batch * (h * w) + index, weight)
+  return jax.vmap(_gather_weighted)(image.reshape(b, h * w, c), index, weight)
 
 
 def ms_deform_sample(value: jax.Array, spatial_shapes: Sequence[tuple[int, int]], locations: jax.Array,
@@ -100,8 +102,7 @@ def ms_deform_sample(value: jax.Array, spatial_shapes: Sequence[tuple[int, int]]
   index = index + jnp.asarray(starts, jnp.int32).reshape(level + (1,))
   tap_weight = tap_weight * weights[..., None].astype(tap_weight.dtype)
   q = locations.shape[1]
-  batch = jnp.arange(b, dtype=jnp.int32).reshape(b, 1, 1, 1)
   head = jnp.arange(heads, dtype=jnp.int32).reshape(1, 1, heads, 1)
-  rows = (batch * s + index.reshape(b, q, heads, -1)) * heads + head
-  out = _gather_weighted(value.reshape(b * s * heads, dh), rows, tap_weight.reshape(b, q, heads, -1))
+  rows = index.reshape(b, q, heads, -1) * heads + head  # into one sample's [S * heads, dh]
+  out = jax.vmap(_gather_weighted)(value.reshape(b, s * heads, dh), rows, tap_weight.reshape(b, q, heads, -1))
   return out.reshape(b, q, heads * dh)
