@@ -59,3 +59,17 @@ def test_multiscale_noise_wins_and_free():
   expect = np.zeros((1, 2, 2, 2), np.uint8)
   expect[0, 0, 0, 0], expect[0, 1, 1, 1] = 255, 5
   np.testing.assert_array_equal(got, expect)
+
+
+def test_lovasz_groups_is_the_mean_of_per_group_losses():
+  """groups=2 on 4 samples = mean of the Lovasz of samples (0, 1) and (2, 3) (DDP's per-device loss)."""
+  rng = np.random.default_rng(2)
+  occ = jnp.asarray(rng.choice([0, 0, 1, 4, 255], size=(4, 4, 4, 2)).astype(np.uint8))
+  lg = jnp.asarray(rng.normal(size=(4, 4, 4, 2, 17)), jnp.float32)
+  grouped = jax.jit(lambda l: losses.lovasz_softmax(l, occ, groups=2))(lg)
+  each = [losses.lovasz_softmax(lg[i:i + 2], occ[i:i + 2]) for i in (0, 2)]
+  np.testing.assert_allclose(float(grouped), float(np.mean(each)), rtol=1e-6)  # same f32 ops per group
+  total, _ = losses.occupancy_loss([lg], occ, scale_weights=(1.0,), lovasz_groups=2)
+  ref, _ = losses.occupancy_loss([lg], occ, scale_weights=(1.0,))
+  np.testing.assert_allclose(float(total - ref), float(grouped - losses.lovasz_softmax(lg, occ)), rtol=1e-5,
+                             atol=1e-6)  # only the Lovasz term changes

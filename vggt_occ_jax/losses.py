@@ -105,14 +105,24 @@ def _lovasz_grad(fg_sorted):
   return jnp.concatenate([jac[..., :1], jac[..., 1:] - jac[..., :-1]], -1)
 
 
-def lovasz_softmax(logits, labels, *, classes='present', ignore=IGNORE, from_probs=False):
+def lovasz_softmax(logits, labels, *, classes='present', ignore=IGNORE, from_probs=False, groups: int = 1):
   """Lovasz-softmax (Berman; GaussianFormer's 5-D variant), per_image=False, on softmax(logits).
 
   classes: 'present' (mean over classes present in the non-ignored labels, 0 if none) or 'all'.
   ignore: one label or a tuple of labels removed before the loss (e.g. (255, 0) drops free voxels too).
   Ignored voxels are kept with zero error and sorted last, which leaves every term unchanged (there
   the Jaccard is constant, so their weight is 0): static shapes, jittable.
+  groups: the batch [B, ...] splits into ``groups`` consecutive groups of B / groups samples, each with its
+  own loss, averaged (= DDP's per-GPU loss with one group per data shard: the sort stays on its device
+  instead of sorting the all-gathered batch).
   """
+  if groups > 1:
+    b = logits.shape[0]
+    if b % groups:
+      raise ValueError(f'batch {b} not divisible into {groups} groups')
+    split = lambda a: a.reshape(groups, b // groups, *a.shape[1:])
+    one = lambda l, y: lovasz_softmax(l, y, classes=classes, ignore=ignore, from_probs=from_probs)
+    return jnp.mean(jax.vmap(one)(split(logits), split(labels)))
   x, y = _flatten(logits, labels)
   c = x.shape[-1]
   p = x if from_probs else jax.nn.softmax(x, axis=-1)
@@ -161,24 +171,26 @@ def multiscale_labels(occ, ratio: int):
 TERMS = ('ce', 'sem_scal', 'geo_scal', 'lovasz')
 
 
-def scale_loss(logits, labels, *, terms: Sequence[str] = TERMS, label_smoothing=0.1, class_weights=None):
-  """One scale's terms, unweighted: dict term -> scalar."""
+def scale_loss(logits, labels, *, terms: Sequence[str] = TERMS, label_smoothing=0.1, class_weights=None,
+               lovasz_groups: int = 1):
+  """One scale's terms, unweighted: dict term -> scalar (Lovasz over ``lovasz_groups`` batch groups)."""
   fns = dict(
       ce=lambda: cross_entropy(logits, labels, class_weights=class_weights, label_smoothing=label_smoothing),
       sem_scal=lambda: sem_scal_loss(logits, labels),
       geo_scal=lambda: geo_scal_loss(logits, labels),
-      lovasz=lambda: lovasz_softmax(logits, labels),
+      lovasz=lambda: lovasz_softmax(logits, labels, groups=lovasz_groups),
   )
   return {t: fns[t]() for t in terms}
 
 
 def occupancy_loss(logits_list, occ, *, scale_weights=(0.5, 0.75, 1.0), label_smoothing=0.1,
-                   class_weights=None, terms: Sequence[str] = TERMS):
+                   class_weights=None, terms: Sequence[str] = TERMS, lovasz_groups: int = 1):
   """The paper's deep-supervised loss: sum_s w_s * (CE_ls + sem_scal + geo_scal + Lovasz) at scale s.
 
   logits_list: per scale [B,X_s,Y_s,Z_s,C], coarse to fine; occ: finest labels [B,X,Y,Z] (0 free, 255
   ignore). Scale s is supervised with ``multiscale_labels(occ, X // X_s)``. With ``terms=('ce',
   'sem_scal', 'geo_scal')``, ``label_smoothing=0`` and weights 0.5**(L-1-s) this is SurroundOcc's OccHead.loss.
+  lovasz_groups: see ``lovasz_softmax(groups=...)`` (1: one Lovasz over the whole batch).
   Returns (total, dict): ``<term>`` = weighted sum over scales, ``scale<s>`` = weighted total of scale s.
   """
   if len(logits_list) != len(scale_weights):
@@ -188,7 +200,7 @@ def occupancy_loss(logits_list, occ, *, scale_weights=(0.5, 0.75, 1.0), label_sm
   for s, (logits, w) in enumerate(zip(logits_list, scale_weights)):
     labels = multiscale_labels(occ, occ.shape[1] // logits.shape[1])
     parts = scale_loss(logits, labels, terms=terms, label_smoothing=label_smoothing,
-                       class_weights=class_weights)
+                       class_weights=class_weights, lovasz_groups=lovasz_groups)
     scale_total = w * sum(parts.values())
     out[f'scale{s}'] = scale_total
     for t in terms:
