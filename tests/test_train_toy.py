@@ -178,6 +178,16 @@ def test_ema_math():
   assert float(state_lib.ema_decay_at(jnp.int32(10**6), 0.999, True)) == pytest.approx(0.999)
 
 
+@pytest.mark.parametrize('max_norm', [0.5, 100.0])  # clipped / passed through
+def test_clip_by_global_norm_equals_optax(max_norm):
+  from vggt_occ_jax.train.optimizer import clip_by_global_norm
+  grads = dict(a=jnp.arange(6.0).reshape(2, 3) - 2.5, b=dict(c=jnp.array([0.3, -4.0])))
+  got, _ = clip_by_global_norm(max_norm).update(grads, optax.EmptyState())
+  want, _ = optax.clip_by_global_norm(max_norm).update(grads, optax.clip_by_global_norm(max_norm).init(grads))
+  for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+    np.testing.assert_allclose(g, w, rtol=1e-6)  # g * (max / |g|) against g / |g| * max: float32 rounding
+
+
 def test_ema_tracks_params_through_steps(toy_run):
   run, cfg = toy_run
   state = jax.tree.map(jnp.copy, run.state)

@@ -86,7 +86,7 @@ def make_train_step(graphdef: nnx.GraphDef, objective: Objective, tx: optax.Grad
       (loss, terms, rest, grads), _ = jax.lax.scan(body, carry0, (micro, jnp.arange(accum)))
       loss, terms, grads = jax.tree.map(lambda x: x / accum, (loss, terms, grads))
 
-    grad_norm = global_norm(grads)  # non-finite when any gradient is
+    grad_norm = global_norm(grads)  # non-finite when any gradient is (or their squares overflow)
     finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
