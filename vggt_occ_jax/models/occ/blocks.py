@@ -108,7 +108,7 @@ def map_slabs(fn, x: jax.Array, chunk: int | None) -> jax.Array:
 
   fn must act on each voxel independently (LayerNorm, Linear, ...): then the result is fn(x). The slabs run
   in a ``lax.map`` whose body is rematerialised, so fn's intermediates exist for one slab at a time in the
-  forward and the backward pass (a loop XLA cannot hoist). chunk None or >= X*Y*Z: one call of fn.
+  forward and the backward pass (a loop XLA cannot hoist). chunk None or >= B*X*Y*Z: one call of fn.
   """
   b, nx, ny, nz, c = x.shape
   if chunk is None or chunk >= b * nx * ny * nz:
