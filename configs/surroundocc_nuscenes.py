@@ -118,6 +118,10 @@ def get_config() -> ml_collections.ConfigDict:
   train.max_consecutive_nonfinite = 10
   train.scale_weights = (0.5, 0.75, 1.0)
   train.label_smoothing = 0.1
+  # 1: one Lovasz over the whole micro-batch. Set it to the number of data shards (it must divide the micro-batch)
+  # for one Lovasz per device as the reference's DDP runs do: on 8 devices the step then plans 20.9 instead of
+  # 25.7 GiB temp per device, because the finest-scale Lovasz inputs are no longer all-gathered to be sorted.
+  train.lovasz_groups = 1
 
   config.mesh = ml_collections.ConfigDict()
   config.mesh.data = -1  # -1: every device not used by the other axis

@@ -23,7 +23,11 @@ Objective = Callable[[nnx.Module, dict[str, jax.Array], jax.Array], tuple[jax.Ar
 
 
 def occupancy_objective(train_cfg: ml_collections.ConfigDict) -> Objective:
-  """VGGTOcc forward on uint8 images [B,S,H,W,3] (/255 here) + the multi-scale occupancy loss."""
+  """VGGTOcc forward on uint8 images [B,S,H,W,3] (/255 here) + the multi-scale occupancy loss.
+
+  ``train.lovasz_groups`` > 1 averages one Lovasz loss per group of consecutive samples (as DDP's per-GPU loss),
+  so on a batch-sharded mesh with one group per data shard the sort stays on its device.
+  """
   from vggt_occ_jax import losses  # pylint: disable=g-import-not-at-top
 
   def objective(model, batch, rng):
@@ -33,7 +37,7 @@ def occupancy_objective(train_cfg: ml_collections.ConfigDict) -> Objective:
     logits = [x.astype(jnp.float32) for x in out['logits']]
     return losses.occupancy_loss(
         logits, batch['occ'], scale_weights=tuple(train_cfg.scale_weights),
-        label_smoothing=train_cfg.label_smoothing)
+        label_smoothing=train_cfg.label_smoothing, lovasz_groups=int(train_cfg.get('lovasz_groups', 1)))
 
   return objective
 
