@@ -1,5 +1,9 @@
 """The paper's 3-scale total and degenerate levels (no free / no occupied / all ignored)."""
 
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -73,3 +77,27 @@ def test_lovasz_groups_is_the_mean_of_per_group_losses():
   ref, _ = losses.occupancy_loss([lg], occ, scale_weights=(1.0,))
   np.testing.assert_allclose(float(total - ref), float(grouped - losses.lovasz_softmax(lg, occ)), rtol=1e-5,
                              atol=1e-6)  # only the Lovasz term changes
+
+
+@pytest.mark.parametrize('n', [5, 24, 29])  # shorter than a block, whole blocks, a ragged last block
+def test_blocked_cumsum_equals_cumsum(n):
+  x = np.random.default_rng(n).normal(size=(3, n)).astype(np.float32)
+  np.testing.assert_allclose(losses.blocked_cumsum(jnp.asarray(x), block=8), np.cumsum(x, -1), rtol=1e-5,
+                             atol=1e-5)  # float32 sums in another order
+
+
+SHARDED_CUMSUM = '''
+import re, jax, jax.numpy as jnp
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from vggt_occ_jax.losses import blocked_cumsum
+x = jax.ShapeDtypeStruct((17, 8192), jnp.float32, sharding=NamedSharding(Mesh(jax.devices(), ('d',)), P(None, 'd')))
+hlo = jax.jit(lambda x: blocked_cumsum(x, block=256)).lower(x).compile().as_text()
+print(max(eval(w.replace('x', '*')) for w in re.findall(r'reduce-window\\(.*window=\\{size=([0-9x]+)', hlo)))
+'''
+
+
+def test_blocked_cumsum_keeps_short_windows_when_sharded():
+  """On 8 devices with the scanned axis sharded, XLA's plain cumsum becomes one 8192-wide reduce-window."""
+  env = dict(os.environ, JAX_PLATFORMS='cpu', XLA_FLAGS='--xla_force_host_platform_device_count=8')
+  out = subprocess.run([sys.executable, '-c', SHARDED_CUMSUM], env=env, capture_output=True, text=True, check=True)
+  assert int(out.stdout.split()[-1]) <= 256, out.stdout

@@ -96,11 +96,30 @@ def geo_scal_loss(logits, labels, *, ignore_index=IGNORE):
   return term(prec, has_occ) + term(rec, has_occ) + term(spec, has_free)
 
 
+def blocked_cumsum(x, block: int = 1024):
+  """``jnp.cumsum(x, -1)`` as a cumsum inside blocks of ``block`` plus one over the block totals.
+
+  XLA lowers cumsum to a reduce-window that a rewrite turns into a log-depth tree, but when the SPMD
+  partitioner shards the scanned axis it emits the O(N^2) window instead (a 40k-long cumsum split over 8 CPU
+  devices: 0.59 s against 3.5 ms unsharded). Here the long axis becomes [N / block, block]: the in-block
+  cumsum runs on an unsharded axis and the one over the totals is only N / block long.
+  """
+  n = x.shape[-1]
+  if n <= block:
+    return jnp.cumsum(x, -1)
+  num = -(-n // block)
+  xb = jnp.pad(x, [(0, 0)] * (x.ndim - 1) + [(0, num * block - n)]).reshape(*x.shape[:-1], num, block)
+  inner = jnp.cumsum(xb, -1)
+  totals = inner[..., -1]
+  offsets = jnp.cumsum(totals, -1) - totals  # exclusive prefix of the block totals
+  return (inner + offsets[..., None]).reshape(*x.shape[:-1], num * block)[..., :n]
+
+
 def _lovasz_grad(fg_sorted):
   """Berman's ``lovasz_grad`` along the last axis (fg sorted by descending error)."""
   gts = fg_sorted.sum(-1, keepdims=True)
-  inter = gts - jnp.cumsum(fg_sorted, -1)
-  union = gts + jnp.cumsum(1.0 - fg_sorted, -1)  # >= 1 everywhere
+  inter = gts - blocked_cumsum(fg_sorted)
+  union = gts + blocked_cumsum(1.0 - fg_sorted)  # >= 1 everywhere
   jac = 1.0 - inter / union
   return jnp.concatenate([jac[..., :1], jac[..., 1:] - jac[..., :-1]], -1)
 
