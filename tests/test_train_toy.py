@@ -182,10 +182,14 @@ def test_ema_math():
 def test_clip_by_global_norm_equals_optax(max_norm):
   from vggt_occ_jax.train.optimizer import clip_by_global_norm
   grads = dict(a=jnp.arange(6.0).reshape(2, 3) - 2.5, b=dict(c=jnp.array([0.3, -4.0])))
-  got, _ = clip_by_global_norm(max_norm).update(grads, optax.EmptyState())
   want, _ = optax.clip_by_global_norm(max_norm).update(grads, optax.clip_by_global_norm(max_norm).init(grads))
-  for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
-    np.testing.assert_allclose(g, w, rtol=1e-6)  # g * (max / |g|) against g / |g| * max: float32 rounding
+  clip = clip_by_global_norm(max_norm)
+  for got, _ in (clip.update(grads, optax.EmptyState()),
+                 clip.update(grads, optax.EmptyState(), grad_norm=optax.tree.norm(grads))):
+    for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want)):
+      np.testing.assert_allclose(g, w, rtol=1e-6)  # g * (max / |g|) against g / |g| * max: float32 rounding
+  given, _ = clip.update(grads, optax.EmptyState(), grad_norm=jnp.float32(1e3))  # the given norm is the one used
+  np.testing.assert_allclose(given['a'], grads['a'] * min(1.0, max_norm / 1e3), rtol=1e-6)
 
 
 def test_ema_tracks_params_through_steps(toy_run):

@@ -30,18 +30,25 @@ def global_norm(tree) -> jax.Array:
   return jax.lax.optimization_barrier(optax.tree.norm(tree))
 
 
-def clip_by_global_norm(max_norm: float) -> optax.GradientTransformation:
-  """``optax.clip_by_global_norm`` (g * max_norm / |g| when |g| >= max_norm) with the norm computed once."""
-  def update(updates, state, params=None):
-    del params
-    norm = global_norm(updates)
+def clip_by_global_norm(max_norm: float) -> optax.GradientTransformationExtraArgs:
+  """``optax.clip_by_global_norm`` (g * max_norm / |g| when |g| >= max_norm).
+
+  ``update(..., grad_norm=n)`` takes the norm the caller already has (the train step computes it once for its
+  non-finite check and its metric); without it the norm is computed here.
+  """
+  def update(updates, state, params=None, *, grad_norm=None, **extra_args):
+    del params, extra_args
+    norm = global_norm(updates) if grad_norm is None else grad_norm
     scale = jnp.where(norm < max_norm, 1.0, max_norm / norm)
     return jax.tree.map(lambda g: g * scale.astype(g.dtype), updates), state
-  return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
+  return optax.GradientTransformationExtraArgs(lambda params: optax.EmptyState(), update)
 
 
-def make_optimizer(train_cfg: ml_collections.ConfigDict) -> optax.GradientTransformation:
-  """clip_by_global_norm(clip_norm) -> AdamW(schedule, weight_decay) on every trainable param (torch default)."""
+def make_optimizer(train_cfg: ml_collections.ConfigDict) -> optax.GradientTransformationExtraArgs:
+  """clip_by_global_norm(clip_norm) -> AdamW(schedule, weight_decay) on every trainable param (torch default).
+
+  ``update`` accepts ``grad_norm=`` (the gradients' global norm, if already known) for the clip.
+  """
   return optax.chain(
       clip_by_global_norm(train_cfg.clip_norm),
       optax.adamw(lr_schedule(train_cfg), b1=0.9, b2=0.999, eps=1e-8, weight_decay=train_cfg.weight_decay))

@@ -92,7 +92,7 @@ def make_train_step(graphdef: nnx.GraphDef, objective: Objective, tx: optax.Grad
 
     grad_norm = global_norm(grads)  # non-finite when any gradient is (or their squares overflow)
     finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params, grad_norm=grad_norm)
     params = optax.apply_updates(state.params, updates)
     ema = state_lib.ema_update(state.ema, params, state_lib.ema_decay_at(
         state.step - state.skipped, train_cfg.ema_decay, train_cfg.ema_warmup))
