@@ -3,9 +3,10 @@
   python bench/train_step.py [--batch 8] [--steps 3] [--runs 3]
 
 Prints one JSON object: per layout steps/s (median of `runs` timed runs of `steps` steps each, after one
-warm-up step that compiles), the compile time and the child process's peak RSS. Each layout runs in its own
-process (XLA_FLAGS=--xla_force_host_platform_device_count must be set before jax starts). Inputs are random
-uint8 images and labels with the real nuScenes rig (no dataset needed); the model, loss and step are real.
+warm-up step), the compile time, the first step's time and the child process's peak RSS. Each layout runs in
+its own process (XLA_FLAGS=--xla_force_host_platform_device_count must be set before jax starts). Inputs are
+random uint8 images and labels with the real nuScenes rig (no dataset needed); the model, loss and step are
+real.
 """
 
 import argparse
@@ -49,20 +50,23 @@ def child(args):
   batch = mesh_lib.shard_batch(random_batch(cfg, args.batch), run.batch_sharding)
   state = run.state
   t0 = time.perf_counter()
-  state, metrics = run.train_step(state, run.frozen, batch)
-  jax.block_until_ready(metrics)
+  step = run.train_step.lower(state, run.frozen, batch).compile()
   compile_s = time.perf_counter() - t0
+  t0 = time.perf_counter()
+  state, metrics = step(state, run.frozen, batch)
+  jax.block_until_ready(metrics)
+  first_step_s = time.perf_counter() - t0
   times = []
   for _ in range(args.runs):
     t0 = time.perf_counter()
     for _ in range(args.steps):
-      state, metrics = run.train_step(state, run.frozen, batch)
+      state, metrics = step(state, run.frozen, batch)
     jax.block_until_ready((state, metrics))
     times.append((time.perf_counter() - t0) / args.steps)
   step_s = statistics.median(times)
   print(json.dumps(dict(devices=jax.device_count(), mesh=dict(run.mesh.shape), batch=args.batch,
                         steps_per_s=1.0 / step_s, samples_per_s=args.batch / step_s, step_s_runs=times,
-                        first_step_s=compile_s, loss=float(metrics['loss']),
+                        compile_s=compile_s, first_step_s=first_step_s, loss=float(metrics['loss']),
                         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)))
 
 
