@@ -146,3 +146,18 @@ def test_block_gradients_float64():
 
     # attention.attention keeps its logits/softmax in float32 even for float64 inputs: ~1e-5 relative.
     check_grads(f, (params, x), order=1, modes=("rev",), atol=5e-5, rtol=5e-5)
+
+
+def test_linear_accumulates_in_float32():
+  """bf16 Linear: bf16 operands, one f32-result dot (AMX on XLA:CPU), bias added in f32, bf16 out."""
+  from vggt_occ_jax.models.linear import Linear
+  lin = Linear(64, 8, dtype=jnp.bfloat16, rngs=nnx.Rngs(0))
+  lin.bias[...] = jnp.linspace(-1.0, 1.0, 8)
+  x = jax.random.normal(jax.random.key(1), (5, 64), jnp.float32)
+  out = lin(x)
+  assert out.dtype == jnp.bfloat16
+  r = lambda a: np.asarray(jnp.asarray(a, jnp.bfloat16), np.float64)
+  want = r(x) @ r(lin.kernel[...]) + r(lin.bias[...])
+  np.testing.assert_allclose(np.asarray(out, np.float64), want, rtol=8e-3, atol=1e-2)  # one bf16 rounding of out
+  hlo = jax.jit(lambda x: lin(x)).lower(x).as_text()
+  assert "tensor<5x64xbf16>, tensor<64x8xbf16>) -> tensor<5x8xf32>" in hlo, hlo

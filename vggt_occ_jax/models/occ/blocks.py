@@ -19,6 +19,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from vggt_occ_jax.models import linear as linear_lib
+
 
 # 'auto': shifted sums on CPU, lax grouped conv elsewhere; 'conv' / 'shifted' force one (benchmarks).
 DW_IMPL = 'auto'
@@ -128,8 +130,8 @@ class ConvBlock3d(nnx.Module):
     self.chunk = chunk
     self.dw = dwconv3d(dim, dtype=dtype, rngs=rngs)
     self.norm = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
-    self.fc1 = nnx.Linear(dim, hidden, dtype=dtype, rngs=rngs)
-    self.fc2 = nnx.Linear(hidden, dim, dtype=dtype, rngs=rngs)
+    self.fc1 = linear_lib.Linear(dim, hidden, dtype=dtype, rngs=rngs)
+    self.fc2 = linear_lib.Linear(hidden, dim, dtype=dtype, rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
     mlp = lambda y: self.fc2(jax.nn.gelu(self.fc1(self.norm(y))))
@@ -140,8 +142,8 @@ class FFN(nnx.Module):
   """x + W2 GELU(W1 x) on [..., C]."""
 
   def __init__(self, dim: int, *, ratio: float = 4.0, dtype=jnp.float32, rngs: nnx.Rngs):
-    self.fc1 = nnx.Linear(dim, int(dim * ratio), dtype=dtype, rngs=rngs)
-    self.fc2 = nnx.Linear(int(dim * ratio), dim, dtype=dtype, rngs=rngs)
+    self.fc1 = linear_lib.Linear(dim, int(dim * ratio), dtype=dtype, rngs=rngs)
+    self.fc2 = linear_lib.Linear(int(dim * ratio), dim, dtype=dtype, rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
     return x + self.fc2(jax.nn.gelu(self.fc1(x)))
@@ -186,7 +188,7 @@ class PatchSplit(nnx.Module):
   def __init__(self, in_dim: int, out_dim: int, *, chunk: int | None = None, dtype=jnp.float32,
                rngs: nnx.Rngs):
     self.out_dim, self.chunk = out_dim, chunk
-    self.proj = nnx.Linear(in_dim, 8 * out_dim, dtype=dtype, rngs=rngs)
+    self.proj = linear_lib.Linear(in_dim, 8 * out_dim, dtype=dtype, rngs=rngs)
     self.norm = nnx.LayerNorm(out_dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:

@@ -17,6 +17,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from vggt_occ_jax.geometry.voxels import voxel_centers
+from vggt_occ_jax.models import linear as linear_lib
 from vggt_occ_jax.models.occ.blocks import ConvBlock3d, CrossBlock, PatchSplit, map_slabs
 from vggt_occ_jax.models.occ.fusion import Fusion
 
@@ -37,7 +38,7 @@ class Head(nnx.Module):
 
   def __init__(self, dim: int, num_classes: int, *, dtype, rngs: nnx.Rngs):
     self.norm = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
-    self.fc = nnx.Linear(dim, num_classes, dtype=dtype, rngs=rngs)
+    self.fc = linear_lib.Linear(dim, num_classes, dtype=dtype, rngs=rngs)
 
   def __call__(self, x):
     return self.fc(self.norm(x)).astype(jnp.float32)
@@ -77,7 +78,7 @@ class OccDecoder(nnx.Module):
           raise ValueError(f'unknown block {kind!r}')
       scales.append(nnx.List(layers))
       needs_proj = 'cross' in kinds and feat_dim != dim
-      feat_proj.append(nnx.Linear(feat_dim, dim, dtype=dtype, rngs=rngs) if needs_proj else None)
+      feat_proj.append(linear_lib.Linear(feat_dim, dim, dtype=dtype, rngs=rngs) if needs_proj else None)
       if s:
         splits.append(PatchSplit(dims[s - 1], dim, chunk=chunk, dtype=dtype, rngs=rngs))
         fusions.append(Fusion(head_cfg.get('fusion', 'channel_dw'), dims[s - 1], dim,

@@ -16,6 +16,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from vggt_occ_jax.models import linear as linear_lib
 from vggt_occ_jax.models.occ.blocks import dwconv3d, map_slabs, upsample2x
 
 VARIANTS = ('none', 'add', 'scalar', 'channel', 'channel_dw', 'unet')
@@ -28,7 +29,7 @@ class Fusion(nnx.Module):
     if variant not in VARIANTS:
       raise ValueError(f'fusion {variant!r} not in {VARIANTS}')
     self.variant, self.chunk = variant, chunk
-    lin = lambda i, o: nnx.Linear(i, o, dtype=dtype, rngs=rngs)
+    lin = lambda i, o: linear_lib.Linear(i, o, dtype=dtype, rngs=rngs)
     if variant in ('add', 'scalar', 'channel', 'channel_dw'):
       self.proj = lin(coarse_dim, fine_dim)
     if variant == 'scalar':

@@ -31,6 +31,7 @@ from flax import nnx
 
 from vggt_occ_jax.geometry.cameras import DEPTH_EPS
 from vggt_occ_jax.geometry.jacobian import projection_jacobian, sigma_min
+from vggt_occ_jax.models import linear as linear_lib
 from vggt_occ_jax.ops.sampling import ms_deform_sample
 
 SIGMA_EPS = 1e-5  # epsilon inside log(sigma_min + eps)
@@ -41,10 +42,10 @@ _MASKED_LOGIT = -1e9  # finite "minus infinity": fully masked rows stay NaN-free
 def _mlp(dims: Sequence[int], *, norm: bool, act, dtype, param_dtype, rngs, last_init=None) -> nnx.Sequential:
   """Linear-[LayerNorm]-act-Linear."""
   last = {} if last_init is None else last_init
-  layers = [nnx.Linear(dims[0], dims[1], dtype=dtype, param_dtype=param_dtype, rngs=rngs)]
+  layers = [linear_lib.Linear(dims[0], dims[1], dtype=dtype, param_dtype=param_dtype, rngs=rngs)]
   if norm:
     layers.append(nnx.LayerNorm(dims[1], dtype=dtype, param_dtype=param_dtype, rngs=rngs))
-  layers += [act, nnx.Linear(dims[1], dims[2], dtype=dtype, param_dtype=param_dtype, rngs=rngs, **last)]
+  layers += [act, linear_lib.Linear(dims[1], dims[2], dtype=dtype, param_dtype=param_dtype, rngs=rngs, **last)]
   return nnx.Sequential(*layers)
 
 
@@ -88,7 +89,7 @@ class PADA(nnx.Module):
     self.stage1, self.stage2, self.stage3 = stage1, stage2, stage3
     self.query_chunk, self.dtype = query_chunk, dtype
     hlp = num_heads * num_levels * num_points
-    dense = functools.partial(nnx.Linear, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    dense = functools.partial(linear_lib.Linear, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
     xavier = nnx.initializers.xavier_uniform()
     zeros = nnx.initializers.zeros_init()
     self.value_proj = dense(dim, dim, kernel_init=xavier, bias_init=zeros)

@@ -3,7 +3,7 @@
 Block (pre-norm): x = x + ls1(attn(norm1(x))); x = x + ls2(mlp(norm2(x))). Attention: qkv Linear with output
 features ordered [q|k|v] x head x hd, optional per-head LayerNorm on q and k (one [hd] affine shared by the
 heads), optional 2D RoPE after it, `attention.attention` on [B, N, heads, hd], proj Linear. MLP: fc1, exact
-GELU, fc2. Params are float32; `dtype` is the compute dtype.
+GELU, fc2. Params are float32; `dtype` is the compute dtype (Linear layers accumulate in float32).
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from vggt_occ_jax.models import linear as linear_lib
 from vggt_occ_jax.models.vggt import attention as attention_lib
 from vggt_occ_jax.models.vggt import rope as rope_lib
 
@@ -38,8 +39,8 @@ class Mlp(nnx.Module):
 
   def __init__(self, dim: int, hidden: int, *, bias: bool, kernel_init, dtype, rngs: nnx.Rngs):
     kw = dict(use_bias=bias, kernel_init=kernel_init, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
-    self.fc1 = nnx.Linear(dim, hidden, **kw)
-    self.fc2 = nnx.Linear(hidden, dim, **kw)
+    self.fc1 = linear_lib.Linear(dim, hidden, **kw)
+    self.fc2 = linear_lib.Linear(hidden, dim, **kw)
 
   def __call__(self, x: jax.Array) -> jax.Array:
     return self.fc2(jax.nn.gelu(self.fc1(x), approximate=False))
@@ -53,11 +54,11 @@ class Attention(nnx.Module):
     self.num_heads = num_heads
     head_dim = dim // num_heads
     kw = dict(kernel_init=kernel_init, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
-    self.qkv = nnx.Linear(dim, 3 * dim, use_bias=qkv_bias, **kw)
+    self.qkv = linear_lib.Linear(dim, 3 * dim, use_bias=qkv_bias, **kw)
     norm = lambda: nnx.LayerNorm(head_dim, epsilon=1e-5, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
     self.q_norm = norm() if qk_norm else None
     self.k_norm = norm() if qk_norm else None
-    self.proj = nnx.Linear(dim, dim, use_bias=proj_bias, **kw)
+    self.proj = linear_lib.Linear(dim, dim, use_bias=proj_bias, **kw)
 
   def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
     """x [B, N, C]; rope = (cos, sin) tables [N, hd] or None."""
