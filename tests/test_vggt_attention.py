@@ -53,10 +53,10 @@ def test_bf16(impl):
 
 
 def test_query_block_is_balanced_and_bounded():
-  blk = attn._query_block(6, 3486, attn._BLOCK_BYTES)
-  assert blk % 8 == 0 and 4 * 6 * 3486 * blk <= attn._BLOCK_BYTES + 4 * 6 * 3486 * 8
-  assert attn._query_block(1, 10, attn._BLOCK_BYTES) == 10
-  assert attn._query_block(96, 7806, attn._BLOCK_BYTES) >= 32  # VGGT-1B global: small blocks stay efficient
+  blk = attn._query_block(6, 3486, attn._BWD_BLOCK_BYTES)
+  assert blk % 8 == 0 and 4 * 6 * 3486 * blk <= attn._BWD_BLOCK_BYTES + 4 * 6 * 3486 * 8
+  assert attn._query_block(1, 10, attn._BWD_BLOCK_BYTES) == 10
+  assert attn._query_block(96, 7806, attn._BWD_BLOCK_BYTES) >= 32  # VGGT-1B global backward
 
 
 def test_unknown_impl():

@@ -5,11 +5,12 @@ Scale 1/sqrt(hd), no mask, no dropout (torch's F.scaled_dot_product_attention de
 
 Implementations (``impl``):
 - ``"reference"``: one einsum + fp32 softmax + einsum; materialises [B, heads, N, N] logits.
-- ``"chunked"``: the same maths over query blocks (``lax.map``), heads-first [B, heads, n, hd]
-  matmuls, scale folded into q, exp in fp32 and the softmax normalisation applied to the [n, hd]
-  output instead of the [n, N] probabilities. Only one ~8 MB block of logits is live at a time (no
-  [N, N] round trips through DRAM, O(n N) memory): on 2 CPU cores ~2.7x faster than ``"reference"`` at
-  3486 tokens (global, 6 heads) and ~1.6x at 581 (bench/attention.py); exact up to fp32 rounding.
+- ``"chunked"``: the same maths in blocks (``lax.map``), scale folded into q, exp in fp32. The forward
+  steps over (head, query block) pairs with ~12 MB of fp32 logits each; the softmax denominator comes out
+  of the PV matmul (a column of ones appended to v), so XLA:CPU fuses each step (dot, max, exp, dot) into one
+  kernel, and the normalisation is applied to the [n, hd] output. O(n N) memory, no [N, N] round trips
+  through DRAM: at 3486 tokens (global, 6 heads) in bf16 ~5x faster than ``"reference"`` on 2 CPU cores
+  (bench/attention.py); exact up to rounding.
   Its VJP is hand-written (flash-attention style): only q, k, v, the output and the per-query logsumexp
   are kept, and the backward recomputes each block's probabilities (float64 inputs compute in float64).
 - ``"cudnn"``: ``jax.nn.dot_product_attention(implementation="cudnn")`` (GPU, fp16/bf16).
@@ -27,8 +28,10 @@ import math
 import jax
 import jax.numpy as jnp
 
-# Bytes of fp32 logits per query block ([B, heads, n, N]): 5-11 MB measured alike on CPU, >= 21 MB slower.
-_BLOCK_BYTES = 8 * 2**20
+# Bytes of fp32 logits per step. Forward: one head per step, ~12 MB (bf16 global attention at 3486 tokens: 72 ms
+# against 128 ms for all 6 heads in 8 MB steps; frame attention alike). Backward: all heads, 8 MB.
+_FWD_BLOCK_BYTES = 12 * 2**20
+_BWD_BLOCK_BYTES = 8 * 2**20
 
 
 _DEFAULT_IMPL = contextvars.ContextVar("attention_impl", default="auto")
@@ -57,22 +60,24 @@ def _acc(dtype) -> jnp.dtype:
   return jnp.promote_types(dtype, jnp.float32)
 
 
-def _block_forward(q: jax.Array, k: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """Heads-first q [B, H, n, hd] (pre-scaled), k, v [B, H, N, hd] -> (softmax(q k^T) v, logsumexp [B, H, n]).
+def _block_forward(q: jax.Array, k: jax.Array, v1: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """One head's query block: q [B, n, hd] (pre-scaled), k [B, N, hd], v1 [B, N, hd + e] = [v | 1 | 0...].
 
-  Both results in the accumulation dtype; the normalisation is applied to the [n, hd] output.
+  -> (softmax(q k^T) v [B, n, hd], logsumexp [B, n]), both in the accumulation dtype. The softmax
+  denominator is the matmul's column of ones, so XLA:CPU fuses the whole block (dot, max, exp, dot) into one
+  kernel and the [n, N] probabilities are read once.
   """
   acc = _acc(q.dtype)
-  s = jnp.einsum("bhqd,bhkd->bhqk", q, k, preferred_element_type=acc)
-  m = jnp.max(s, axis=-1, keepdims=True)
-  p = jnp.exp(s - m)
-  denom = jnp.sum(p, axis=-1, keepdims=True)
-  out = jnp.einsum("bhqk,bhkd->bhqd", p.astype(v.dtype), v, preferred_element_type=acc)
-  return out / denom, (m + jnp.log(denom))[..., 0]
+  hd = q.shape[-1]
+  s = jnp.einsum("bqd,bkd->bqk", q, k, preferred_element_type=acc)
+  m = jnp.max(s, axis=-1)
+  o = jnp.einsum("bqk,bkd->bqd", jnp.exp(s - m[..., None]).astype(v1.dtype), v1, preferred_element_type=acc)
+  denom = o[..., hd]
+  return o[..., :hd] / denom[..., None], m + jnp.log(denom)
 
 
 def _block_backward(q, k, v, out, lse, dout):
-  """Gradients of one query block: (dq [B, H, n, hd], dk, dv [B, H, N, hd]) in the accumulation dtype.
+  """Gradients of one query block of every head: (dq [H, B, n, hd], dk, dv [H, B, N, hd]), accumulation dtype.
 
   p = exp(q k^T - lse) is recomputed; ds = p * (dout v^T - rowsum(dout * out)).
   """
@@ -88,35 +93,52 @@ def _block_backward(q, k, v, out, lse, dout):
 
 
 def _blocks(x: jax.Array, block: int) -> jax.Array:
-  """[B, H, n, hd] -> [num_blocks, B, H, block, hd], zero-padded queries."""
-  b, h, n, d = x.shape
+  """[H, B, n, hd] -> [num_blocks, H, B, block, hd], zero-padded queries."""
+  h, b, n, d = x.shape
   num = -(-n // block)
   x = jnp.pad(x, ((0, 0), (0, 0), (0, num * block - n), (0, 0)))
-  return jnp.moveaxis(x.reshape(b, h, num, block, d), 2, 0)
+  return jnp.moveaxis(x.reshape(h, b, num, block, d), 2, 0)
 
 
 def _unblocks(x: jax.Array, n: int) -> jax.Array:
-  """[num_blocks, B, H, block, hd] -> [B, H, n, hd]."""
+  """[num_blocks, H, B, block, hd] -> [H, B, n, hd]."""
   x = jnp.moveaxis(x, 0, 2)
   return x.reshape(*x.shape[:2], -1, x.shape[-1])[:, :, :n]
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3,))
-def _blocked(q: jax.Array, k: jax.Array, v: jax.Array, block: int) -> jax.Array:
-  return _blocked_fwd(q, k, v, block)[0]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _blocked(q: jax.Array, k: jax.Array, v: jax.Array, fwd_block: int, bwd_block: int) -> jax.Array:
+  return _blocked_fwd(q, k, v, fwd_block, bwd_block)[0]
 
 
-def _blocked_fwd(q, k, v, block):
-  """lax.map over query blocks; keeps (q, k, v, out, lse) for the backward, never the [n, N] probabilities."""
-  n = q.shape[2]
-  out, lse = jax.lax.map(lambda qi: _block_forward(qi, k, v), _blocks(q, block))
-  out, lse = _unblocks(out, n), _unblocks(lse[..., None], n)[..., 0]
-  out = out.astype(q.dtype)
+def _blocked_fwd(q, k, v, fwd_block, bwd_block):
+  """Head-major q [H, B, n, hd], k, v [H, B, N, hd]: one lax.map over (head, query block) steps.
+
+  Keeps (q, k, v, out, lse) for the backward, never the [n, N] probabilities.
+  """
+  del bwd_block
+  h, _, n, hd = q.shape
+  extra = 16 - hd % 16  # the ones column, padded so hd + extra is a multiple of 16
+  v1 = jnp.concatenate([v, jnp.zeros((*v.shape[:-1], extra), v.dtype).at[..., 0].set(1)], axis=-1)
+  qb = _blocks(q, fwd_block)  # [nb, H, B, block, hd]
+  nb = qb.shape[0]
+
+  def step(xs):
+    qi, i = xs
+    head = i // nb
+    return _block_forward(qi, jax.lax.dynamic_index_in_dim(k, head, keepdims=False),
+                          jax.lax.dynamic_index_in_dim(v1, head, keepdims=False))
+
+  items = jnp.swapaxes(qb, 0, 1).reshape(h * nb, *qb.shape[2:])  # head-major steps
+  out, lse = jax.lax.map(step, (items, jnp.arange(h * nb)))
+  unitems = lambda x: _unblocks(jnp.swapaxes(x.reshape(h, nb, *x.shape[1:]), 0, 1), n)
+  out, lse = unitems(out).astype(q.dtype), unitems(lse[..., None])[..., 0]
   return out, (q, k, v, out, lse)
 
 
-def _blocked_bwd(block, res, dout):
-  """Scan over query blocks: dq per block, dk / dv accumulated in the carry (flash-attention backward)."""
+def _blocked_bwd(fwd_block, block, res, dout):
+  """Scan over query blocks of all heads: dq per block, dk / dv accumulated in the carry (flash backward)."""
+  del fwd_block
   q, k, v, out, lse = res
   n = q.shape[2]
   acc = _acc(q.dtype)
@@ -143,13 +165,14 @@ def _query_block(batch_heads: int, n: int, block_bytes: int) -> int:
 
 
 def attention_chunked(q: jax.Array, k: jax.Array, v: jax.Array, *, block: int | None = None) -> jax.Array:
-  """Query-blocked exact attention; ``block`` queries per step (default: from _BLOCK_BYTES)."""
+  """Query-blocked exact attention; ``block`` queries per forward step (default: from _FWD_BLOCK_BYTES)."""
   b, n, h, d = q.shape
   dtype = q.dtype
-  qt, kt, vt = (x.transpose(0, 2, 1, 3) for x in (q, k, v))
+  qt, kt, vt = (x.transpose(2, 0, 1, 3) for x in (q, k, v))  # head-major [H, B, N, hd]
   qt = (qt.astype(_acc(dtype)) * (1.0 / math.sqrt(d))).astype(dtype)
-  block = min(block or _query_block(b * h, k.shape[1], _BLOCK_BYTES), n)
-  return _blocked(qt, kt, vt, block).transpose(0, 2, 1, 3)
+  fwd = min(block or _query_block(b, k.shape[1], _FWD_BLOCK_BYTES), n)
+  bwd = min(_query_block(b * h, k.shape[1], _BWD_BLOCK_BYTES), n)
+  return _blocked(qt, kt, vt, fwd, bwd).transpose(1, 2, 0, 3)
 
 
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, impl: str | None = None) -> jax.Array:
