@@ -14,8 +14,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import machine  # bench/machine.py
 import os
-import platform
 import statistics
 import time
 
@@ -168,8 +168,8 @@ def main():
     results[dt] = {k: ({kk: round(vv, 5) for kk, vv in v.items()} if isinstance(v, dict) and "min_s" in v else v)
                    for k, v in res.items()}
   print(json.dumps({"bench": "attention", "results": results, "loadavg_before": load_before,
-                    "loadavg_after": os.getloadavg(), "cpu_count": os.cpu_count(),
-                    "processor": platform.processor() or platform.machine(),
+                    "loadavg_after": os.getloadavg(),
+                    "machine": machine.describe(),
                     "xla_flags": os.environ.get("XLA_FLAGS", "")}, indent=1))
 
 

@@ -13,10 +13,10 @@
 
 import argparse
 import json
+import machine  # bench/machine.py
 import os
 import pathlib
 import pickle
-import platform
 import resource
 import shutil
 import statistics
@@ -97,8 +97,8 @@ def main():
   try:
     cfg = _demo_root(tmp, copies=4 * args.samples)
     out = dict(
-      bench='data', machine=platform.processor() or platform.machine(), cpu_count=os.cpu_count(),
-      loadavg_before=os.getloadavg(), image_size=tuple(cfg.image_size), grid_size=tuple(cfg.grid_size),
+      bench='data', machine=machine.describe(), loadavg_before=os.getloadavg(), image_size=tuple(cfg.image_size),
+      grid_size=tuple(cfg.grid_size),
       batch=args.batch, augment=dict(cfg.augment))
     for w in (0, 2):
       out[f'pipeline_{w}_workers'] = _pipeline_rate(cfg, w, args.samples, args.batch)

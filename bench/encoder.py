@@ -17,8 +17,8 @@ from __future__ import annotations
 import argparse
 import ctypes
 import json
+import machine  # bench/machine.py
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -114,7 +114,7 @@ def main():
     "bench": "encoder", "config": "embed 384, depth 8, heads 6, dinov2_vits14_reg, B=1 S=6 252x448",
     "results": results, "best_median_s": min((r["median_s"] for r in ok), default=None),
     "torch_baseline": TORCH_BASELINE, "loadavg_before": load_before, "loadavg_after": os.getloadavg(),
-    "cpu_count": os.cpu_count(), "processor": platform.processor() or platform.machine(),
+    "machine": machine.describe(),
     "xla_flags": os.environ.get("XLA_FLAGS", ""),
   }, indent=1))
 

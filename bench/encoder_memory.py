@@ -9,8 +9,8 @@ returning the DPT layers (4, 11, 17, 23). Prints one JSON object (sizes in MiB).
 
 import argparse
 import json
+import machine  # bench/machine.py
 import os
-import platform
 import resource
 import time
 
@@ -60,7 +60,7 @@ def main():
     bench="encoder_memory", model="VGGT-1B aggregator", compiled_for=jax.devices()[0].platform, executed=False,
     image_hw=args.hw, layers=args.layers, dtype=args.dtype, param_dtype=args.param_dtype, remat=args.remat,
     attention="attention.attention(impl='auto') as compiled for this backend", runs=runs,
-    machine=platform.processor() or platform.machine(), cpu_count=os.cpu_count(), loadavg=os.getloadavg(),
+    machine=machine.describe(),
     peak_rss_mib=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1))))
 
 

@@ -10,9 +10,9 @@ the S2 queries (not part of the fusion), and the SurroundOcc counts of fixtures/
 """
 
 import json
+import machine  # bench/machine.py
 import os
 import pathlib
-import platform
 import resource
 
 import jax
@@ -86,7 +86,7 @@ def main():
           linear_256to64_at_S1=ref_g.get('linear_256to64_at100x100x8'),
           dwconv3_64_at_S2=ref_g.get('dwconv3_64_at200x200x16')),
       reduction_unet_over_channel_dw=variants['unet'] / variants['channel_dw'],
-      machine=dict(processor=platform.processor(), cpu_count=os.cpu_count(), loadavg=os.getloadavg()),
+      machine=machine.describe(),
       jax=jax.__version__, peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
   ), indent=1))
 

@@ -16,8 +16,8 @@ machine is shared: 24 GB); the compiled FLOP count is reported too.
 
 import argparse
 import json
+import machine  # bench/machine.py
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -125,7 +125,7 @@ def main():
   print(json.dumps(dict(
       bench='head', what='DPT neck + PA-DA decoder, paper config, batch 1, 6 cameras 378x672, random encoder tokens',
       results=results,
-      machine=dict(processor=platform.processor(), cpu_count=os.cpu_count(), loadavg=os.getloadavg()),
+      machine=machine.describe(),
   ), indent=1))
 
 

@@ -11,8 +11,8 @@ ms_deform_sample alone) and sigma_min on the Jacobians at p_ref of all queries x
 
 import argparse
 import json
+import machine  # bench/machine.py
 import os
-import platform
 import resource
 import subprocess
 import sys
@@ -158,8 +158,8 @@ def main():
     return
 
   result = dict(
-      bench="pada", machine=platform.processor() or platform.machine(), cpu_count=os.cpu_count(),
-      loadavg_start=os.getloadavg(), queries=args.queries, cameras=6, heads=4, levels=LEVELS, points=4, channels=256,
+      bench="pada", machine=machine.describe(), loadavg_start=os.getloadavg(), queries=args.queries, cameras=6,
+      heads=4, levels=LEVELS, points=4, channels=256,
       query_chunk=chunk, runs=args.runs)
   def record(key, *extra):
     result[key] = _run_child(args, "--worker", *extra)

@@ -11,8 +11,8 @@ one, so the temp figure is indicative; arguments/outputs (state, frozen weights,
 
 import argparse
 import json
+import machine  # bench/machine.py
 import os
-import platform
 import resource
 import sys
 import time
@@ -80,7 +80,7 @@ def main():
       per_device_peak_estimate_gib=live / 2**30,
       flops_per_step_per_device=float(cost.get('flops', float('nan'))) if cost else None,
       lower_s=t_lower, compile_s=t_compile, host_peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-      machine=platform.processor(), cpu_count=os.cpu_count(), loadavg=os.getloadavg())))
+      machine=machine.describe())))
 
 
 if __name__ == '__main__':

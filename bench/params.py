@@ -9,8 +9,8 @@ listed apart.
 """
 
 import json
+import machine  # bench/machine.py
 import os
-import platform
 import resource
 
 import jax
@@ -51,7 +51,7 @@ def main():
           decoder_total=p(dec) / 1e6, pada_x3=cross / 1e6, cross_norm_ffn=cross_rest / 1e6, conv_blocks=conv / 1e6,
           patch_splits=p(dec.splits) / 1e6, fusions=p(dec.fusions) / 1e6, heads=p(dec.heads) / 1e6,
           embed_S0=dec.embed.size / 1e6, feat_proj=p(dec.feat_proj) / 1e6),
-      machine=dict(processor=platform.processor(), cpu_count=os.cpu_count(), loadavg=os.getloadavg()),
+      machine=machine.describe(),
       peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
   )
   print(json.dumps(out, indent=1))

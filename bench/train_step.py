@@ -11,8 +11,8 @@ real.
 
 import argparse
 import json
+import machine  # bench/machine.py
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -91,8 +91,8 @@ def main():
            str(args.steps), '--runs', str(args.runs), '--fsdp', str(fsdp)]
     out = subprocess.run(cmd, env=env, capture_output=True, text=True, check=True)
     results[name] = json.loads(out.stdout.strip().splitlines()[-1])
-  print(json.dumps(dict(bench='train_step', config='configs/synthetic_tiny.py', machine=platform.processor(),
-                        cpu_count=os.cpu_count(), loadavg=os.getloadavg(), **results)))
+  print(json.dumps(dict(bench='train_step', config='configs/synthetic_tiny.py', machine=machine.describe(),
+                        **results)))
 
 
 if __name__ == '__main__':
