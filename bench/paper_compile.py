@@ -1,6 +1,6 @@
 """Lowers and compiles the paper config's train step for an 8-device mesh from abstract shapes (no weights).
 
-  python bench/paper_compile.py [--devices 8] [--fsdp 1] [--per_device 3] [--accum 4] [--remat]
+  python bench/paper_compile.py [--devices 8] [--fsdp 1] [--per_device 3] [--accum 4] [--remat] [--lovasz_groups 8]
 
 The mesh is simulated on CPU (--xla_force_host_platform_device_count); the step is the real one (frozen bf16
 VGGT-1B encoder outside the gradient, fp32 head params + AdamW + EMA, accumulation over `accum` micro-batches
@@ -28,6 +28,7 @@ def parse():
   p.add_argument('--accum', type=int, default=4, help='accumulation steps (paper: 4)')
   p.add_argument('--remat', action='store_true', help='remat every encoder block')
   p.add_argument('--head_remat', action='store_true', help='remat the decoder blocks (model.head.remat)')
+  p.add_argument('--lovasz_groups', type=int, default=1, help='train.lovasz_groups (8: one Lovasz per data shard)')
   return p.parse_args()
 
 
@@ -47,6 +48,7 @@ def main():
   cfg.data.batch_size = args.per_device * args.devices * args.accum
   cfg.model.encoder.remat = args.remat
   cfg.model.head.remat = args.head_remat
+  cfg.train.lovasz_groups = args.lovasz_groups
   t0 = time.perf_counter()
   run = loop.setup(cfg, loop.occupancy_task(), abstract=True)
   h, w = cfg.data.image_size
@@ -74,6 +76,7 @@ def main():
       mesh=dict(run.mesh.shape), global_batch=b, micro_batch=b // args.accum, accum_steps=args.accum,
       per_device_micro_batch=args.per_device, image_size=[h, w], grid_size=list(cfg.data.grid_size),
       dtype=cfg.model.dtype, encoder_remat=args.remat, head_remat=args.head_remat,
+      lovasz_groups=args.lovasz_groups,
       trainable_params=count(run.state.params), frozen_params=count(run.frozen),
       train_state_bytes_total=nbytes(run.state), frozen_bytes_total=nbytes(run.frozen),
       per_device_memory=per_device, per_device_memory_gib={k: v / 2**30 for k, v in per_device.items()},
