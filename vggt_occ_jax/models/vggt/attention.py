@@ -126,14 +126,13 @@ def _blocked_fwd(q, k, v, fwd_block, bwd_block):
   def step(xs):
     qi, i = xs
     head = i // nb
-    out, lse = _block_forward(qi, jax.lax.dynamic_index_in_dim(k, head, keepdims=False),
-                              jax.lax.dynamic_index_in_dim(v1, head, keepdims=False))
-    return out.astype(q.dtype), lse
+    return _block_forward(qi, jax.lax.dynamic_index_in_dim(k, head, keepdims=False),
+                          jax.lax.dynamic_index_in_dim(v1, head, keepdims=False))
 
   items = jnp.swapaxes(qb, 0, 1).reshape(h * nb, *qb.shape[2:])  # head-major steps
   out, lse = jax.lax.map(step, (items, jnp.arange(h * nb)))
   unitems = lambda x: _unblocks(jnp.swapaxes(x.reshape(h, nb, *x.shape[1:]), 0, 1), n)
-  out, lse = unitems(out), unitems(lse[..., None])[..., 0]
+  out, lse = unitems(out).astype(q.dtype), unitems(lse[..., None])[..., 0]
   return out, (q, k, v, out, lse)
 
 
