@@ -7,7 +7,9 @@ PyTorch on these machines: 2.30 s median, 828 MB peak RSS (2 threads).
 Each (precision, attention impl) runs in a fresh subprocess so its peak RSS is its own. Prints one JSON object:
 per run the jitted forward's median / min / all wall times (2 warm-ups, --runs timed), the process CPU seconds
 per forward (robust to other jobs on a shared machine), peak RSS (ru_maxrss), the RSS after import / building
-the params / compiling, XLA's temp and output sizes; plus load average, cpu count, processor.
+the params / compiling (before the compiler's freed memory is trimmed), the peak by the end of compiling, XLA's
+temp and output sizes; plus load average and the machine. glibc keeps freed XLA buffers in its heap, so the
+peak RSS creeps up over the runs (forcing them back with MALLOC_MMAP_THRESHOLD_ makes every run 2.7x slower).
 
   python bench/encoder.py [--runs 5] [--dtypes float32,bfloat16] [--impls auto]
 """
@@ -68,7 +70,8 @@ def worker(dtype_name: str, impl: str, runs: int) -> dict:
   t0 = time.perf_counter()
   compiled = forward.lower(state, images).compile()
   compile_s = time.perf_counter() - t0
-  rss_compiled = _current_rss_mb()
+  rss_compiled, peak_compiled = _current_rss_mb(), _rss_mb()
+  ctypes.CDLL("libc.so.6").malloc_trim(0)  # and the compiler's (~135 MB that glibc would keep in its heap)
   mem = compiled.memory_analysis()
   for _ in range(2):
     jax.block_until_ready(compiled(state, images))
@@ -83,6 +86,7 @@ def worker(dtype_name: str, impl: str, runs: int) -> dict:
     "times_s": [round(t, 4) for t in times], "cpu_s_per_forward": statistics.median(cpu),
     "compile_s": compile_s, "peak_rss_mb": _rss_mb(), "rss_after_import_mb": rss_import,
     "rss_after_build_mb": rss_built, "rss_after_compile_mb": rss_compiled,
+    "peak_rss_by_compile_mb": peak_compiled,
     "xla_temp_mb": mem.temp_size_in_bytes / 2**20, "xla_output_mb": mem.output_size_in_bytes / 2**20,
     "params": int(sum(x.size for x in jax.tree.leaves(state))),
     "speedup_vs_torch": TORCH_BASELINE["median_s"] / statistics.median(times),
