@@ -136,7 +136,7 @@ def _blocked_fwd(q, k, v, fwd_block, bwd_block):
   return out, (q, k, v, out, lse)
 
 
-def _blocked_bwd(fwd_block, block, res, dout):
+def _blocked_bwd(fwd_block, bwd_block, res, dout):
   """Scan over query blocks of all heads: dq per block, dk / dv accumulated in the carry (flash backward)."""
   del fwd_block
   q, k, v, out, lse = res
@@ -147,8 +147,8 @@ def _blocked_bwd(fwd_block, block, res, dout):
     dq, dk, dv = _block_backward(*xs[:1], k, v, *xs[1:])
     return (carry[0] + dk, carry[1] + dv), dq
 
-  xs = (_blocks(q, block), _blocks(out.astype(acc), block), _blocks(lse[..., None], block)[..., 0],
-        _blocks(dout, block))
+  xs = (_blocks(q, bwd_block), _blocks(out.astype(acc), bwd_block), _blocks(lse[..., None], bwd_block)[..., 0],
+        _blocks(dout, bwd_block))
   zeros = jnp.zeros(k.shape, acc)
   (dk, dv), dq = jax.lax.scan(body, (zeros, zeros), xs)
   return _unblocks(dq, n).astype(q.dtype), dk.astype(k.dtype), dv.astype(v.dtype)
