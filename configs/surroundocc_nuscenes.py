@@ -89,8 +89,8 @@ def get_config() -> ml_collections.ConfigDict:
   head.pada.stage3 = True
   # Memory (measured with bench/head.py's compile, paper head fwd+bwd, batch 1, CPU fp32): PA-DA runs 5000 queries
   # at a time (S0 2 chunks, S1 16) and every per-voxel part (block MLPs, PatchSplit, fusion norm, heads) in slabs
-  # of <= 40000 voxels (the batch's); XLA temp 22.3 GB (query_chunk 10000, unchunked MLPs, head.remat) -> 7.8 GB;
-  # 10000 / 80000 give 10.9 / 12.6 GB. head.remat then saves nothing (7.80 vs 7.76 GB), so it stays off.
+  # of <= 40000 voxels; both count the batch's. XLA temp 22.3 GB (query_chunk 10000, unchunked MLPs, head.remat)
+  # -> 7.8 GB; 10000 / 80000 give 10.9 / 12.6 GB. head.remat then saves nothing (7.80 vs 7.76 GB), so it stays off.
   head.pada.query_chunk = 5000
   head.mlp_chunk = 40000
   head.fusion = 'channel_dw'  # 'none'|'add'|'scalar'|'channel'|'channel_dw'|'unet'

@@ -203,6 +203,21 @@ def test_chunked_gradients_equal_one_pass():
     np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
 
 
+def test_batch_of_two_in_chunks_equals_each_sample():
+  """query_chunk counts the batch's queries: 4 over B = 2 is 2 queries of each sample per chunk (4 chunks of 7)."""
+  layer = _layer((True, True, True))
+  ins = [_inputs(q=7, seed=s) for s in (0, 1)]
+  query, ref = (jnp.concatenate([x[i] for x in ins]) for i in (0, 1))
+  feats = [jnp.concatenate([x[2][lv] for x in ins]) for lv in range(len(SHAPES))]
+  cam = _rig()
+  cam2 = jax.tree.map(lambda a: jnp.concatenate([a, a]), cam)
+  out = nnx.jit(lambda m, q, r, f, c: m(q, r, f, c, query_chunk=4))(layer, query, ref, feats, cam2)
+  jaxpr = jax.make_jaxpr(lambda q: layer(q, ref, feats, cam2, query_chunk=4))(query)
+  assert [e.params['length'] for e in jaxpr.eqns if e.primitive.name == 'scan'] == [4]
+  for i in (0, 1):
+    np.testing.assert_allclose(out[i], _forward(layer, *ins[i], cam)[0][0], rtol=1e-5, atol=1e-6)  # f32 fusion order
+
+
 def test_check_grads_float64():
   """Reverse-mode gradients vs finite differences in float64 through the whole layer.
 

@@ -77,7 +77,9 @@ class PADA(nnx.Module):
   """PA-DA cross-attention layer (includes value / output projections and the residual, as SurroundOcc's SCA).
 
   Args: dim C; num_heads, num_levels L, num_points P; stage1..3 switches; offset_init_radius: metres between
-  consecutive stage-1 initial points of a head; query_chunk: default chunk size (None = all queries at once).
+  consecutive stage-1 initial points of a head; query_chunk: default chunk size in queries of the whole batch
+  (each chunk holds query_chunk // B queries of every sample, as ``head.mlp_chunk`` counts the batch's voxels;
+  None = all queries at once).
   """
 
   def __init__(self, dim: int, *, num_heads: int = 4, num_levels: int = 4, num_points: int = 4,
@@ -163,6 +165,8 @@ class PADA(nnx.Module):
     ref_points = ref_points.astype(jnp.promote_types(ref_points.dtype, jnp.float32))
     chunk = self.query_chunk if query_chunk is None else query_chunk
     q = query.shape[1]
+    if chunk is not None:
+      chunk = max(1, chunk // b)
     if chunk is None or chunk >= q:
       out, aux = self._attend(query, ref_points, value, shapes, camera)
       return (out, aux) if return_aux else out
