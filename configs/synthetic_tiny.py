@@ -52,8 +52,9 @@ def get_config() -> ml_collections.ConfigDict:
   model.head.pada.num_points = 2
 
   train = config.train
-  # Sized for ~10 min of training on 2 quiet CPU cores (~1.2 s per step), the whole job for well under 15.
-  train.steps = 500
+  # Sized for ~9 min of training on 2 quiet CPU cores (~0.8-0.9 s per step), the whole job for well under 15.
+  # Val mIoU over the prior: +10.7 at 500 steps, +12.3 at 650.
+  train.steps = 600
   train.lr = 1e-3
   train.warmup_steps = 30
   train.end_lr = 1e-5
@@ -61,6 +62,6 @@ def get_config() -> ml_collections.ConfigDict:
   train.ema_decay = 0.99
   train.ema_warmup = True
   train.log_every = 5
-  train.eval_every = 500  # once, at the end (validation costs about as much as 15 train steps)
+  train.eval_every = 600  # once, at the end (validation costs about as much as 15 train steps)
   train.ckpt_every = 100
   return config
