@@ -87,12 +87,13 @@ def test_blocked_cumsum_equals_cumsum(n):
 
 
 SHARDED_CUMSUM = '''
-import re, jax, jax.numpy as jnp
+import math, re, jax, jax.numpy as jnp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from vggt_occ_jax.losses import blocked_cumsum
 x = jax.ShapeDtypeStruct((17, 8192), jnp.float32, sharding=NamedSharding(Mesh(jax.devices(), ('d',)), P(None, 'd')))
 hlo = jax.jit(lambda x: blocked_cumsum(x, block=256)).lower(x).compile().as_text()
-print(max(eval(w.replace('x', '*')) for w in re.findall(r'reduce-window\\(.*window=\\{size=([0-9x]+)', hlo)))
+windows = re.findall(r'reduce-window\\(.*window=\\{size=([0-9x]+)', hlo)
+print(max(math.prod(map(int, w.split('x'))) for w in windows))
 '''
 
 
