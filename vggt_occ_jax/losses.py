@@ -118,8 +118,10 @@ def blocked_cumsum(x, block: int = 1024):
 def _lovasz_grad(fg_sorted):
   """Berman's ``lovasz_grad`` along the last axis (fg sorted by descending error)."""
   gts = fg_sorted.sum(-1, keepdims=True)
-  inter = gts - blocked_cumsum(fg_sorted)
-  union = gts + blocked_cumsum(1.0 - fg_sorted)  # >= 1 everywhere
+  fg_seen = blocked_cumsum(fg_sorted)
+  seen = jnp.arange(1, fg_sorted.shape[-1] + 1, dtype=fg_sorted.dtype)
+  inter = gts - fg_seen
+  union = gts + (seen - fg_seen)  # cumsum(1 - fg): exact, fg is 0 / 1; >= 1 everywhere
   jac = 1.0 - inter / union
   return jnp.concatenate([jac[..., :1], jac[..., 1:] - jac[..., :-1]], -1)
 
