@@ -98,8 +98,7 @@ def main():
     cfg = _demo_root(tmp, copies=4 * args.samples)
     out = dict(
       bench='data', machine=machine.describe(), loadavg_before=os.getloadavg(), image_size=tuple(cfg.image_size),
-      grid_size=tuple(cfg.grid_size),
-      batch=args.batch, augment=dict(cfg.augment))
+      grid_size=tuple(cfg.grid_size), batch=args.batch, augment=dict(cfg.augment))
     for w in (0, 2):
       out[f'pipeline_{w}_workers'] = _pipeline_rate(cfg, w, args.samples, args.batch)
     (tmp / 'syn').mkdir()

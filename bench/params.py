@@ -17,7 +17,7 @@ import jax
 from flax import nnx
 
 from configs import surroundocc_nuscenes
-from vggt_occ_jax.models.occ.model import NECK_UNUSED, VGGTOcc, trainable_filter, unused_neck
+from vggt_occ_jax.models.occ.model import NECK_UNUSED, VGGTOcc, neck_part, trainable_filter, unused_neck
 
 
 def count(tree) -> int:
@@ -34,8 +34,7 @@ def main():
                    for b, k in zip(scale, kinds) if k == 'cross')
   conv = sum(p(b) for scale, kinds in zip(dec.scales, dec.kinds) for b, k in zip(scale, kinds) if k == 'conv')
   neck = model.neck
-  under = lambda q: lambda path, _: tuple(path[:1 + len(q)]) == ('neck', *q)
-  unused = {'.'.join(map(str, q)): count(nnx.state(model, nnx.All(nnx.Param, under(q)))) for q in NECK_UNUSED}
+  unused = {'.'.join(map(str, q)): count(nnx.state(model, nnx.All(nnx.Param, neck_part(q)))) for q in NECK_UNUSED}
   assert sum(unused.values()) == count(nnx.state(model, nnx.All(nnx.Param, unused_neck)))
   trainable = count(nnx.state(model, trainable_filter(cfg)))
   neck_total = p(neck)

@@ -34,9 +34,14 @@ NECK_UNUSED = (('projects', 0), ('resize_layers', 0), ('scratch', 'layer1_rn'), 
                ('scratch', 'output_conv1'), ('scratch', 'output_conv2'))
 
 
-def unused_neck(path, _) -> bool:
-  """nnx filter: the neck parameters under NECK_UNUSED (paths of the whole VGGTOcc)."""
-  return path[:1] == ('neck',) and any(tuple(path[1:1 + len(p)]) == p for p in NECK_UNUSED)
+def neck_part(part: tuple):
+  """nnx filter: the state under ``neck.<part>`` (paths of the whole VGGTOcc), e.g. ('scratch', 'refinenet1')."""
+  return lambda path, _: tuple(path[:1 + len(part)]) == ('neck', *part)
+
+
+def unused_neck(path, value) -> bool:
+  """nnx filter: the neck parameters under NECK_UNUSED."""
+  return any(neck_part(part)(path, value) for part in NECK_UNUSED)
 
 
 def trainable_filter(model_cfg):
