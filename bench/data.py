@@ -69,13 +69,13 @@ def _pipeline_rate(cfg, workers, samples, batch):
 
 def _synthetic_rate(tmp, scenes):
   cfg = synthetic_tiny.get_config().data
-  plain = synthetic._plain(cfg)  # pylint: disable=protected-access
-  synthetic._scene_samples((plain, 'train', 0, str(tmp)))  # pylint: disable=protected-access  # warm-up
+  plain = synthetic.plain_config(cfg)
+  synthetic.scene_samples((plain, 'train', 0, str(tmp)))  # warm-up
   rates, cpu = [], []
   for r in range(3):
     t, c = time.perf_counter(), time.process_time()
     for i in range(scenes):
-      synthetic._scene_samples((plain, 'train', 1 + r * scenes + i, str(tmp)))  # pylint: disable=protected-access
+      synthetic.scene_samples((plain, 'train', 1 + r * scenes + i, str(tmp)))
     rates.append(scenes / (time.perf_counter() - t))
     cpu.append((time.process_time() - c) / scenes)
   rate = statistics.median(rates)

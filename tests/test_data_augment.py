@@ -14,7 +14,7 @@ from vggt_occ_jax.data import augment, rig, synthetic
 HW = (112, 196)
 GRID = (48, 48, 8)
 PC_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
-PALETTE = np.round(synthetic._COLOUR * 255)  # pylint: disable=protected-access
+PALETTE = np.round(synthetic.BASE_COLOUR * 255)
 AUG = ml_collections.ConfigDict(dict(flip=True, rotate_deg=5.4, resize_max=0.05))
 
 

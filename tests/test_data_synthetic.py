@@ -8,6 +8,7 @@ import pytest
 
 from configs import synthetic_tiny
 from vggt_occ_jax.data import pipeline, rig, surroundocc, synthetic
+from vggt_occ_jax.data.synthetic import __main__ as synthetic_cli
 
 SPLITS = ('train', 'val')
 
@@ -49,8 +50,8 @@ def test_layout_and_info_fields(dataset):
 
 def test_deterministic_by_seed(dataset, tmp_path):
   cfg, _ = dataset
-  job = (synthetic._plain(cfg), 'train', 1, str(tmp_path))  # pylint: disable=protected-access
-  infos = synthetic._scene_samples(job)  # pylint: disable=protected-access
+  job = (synthetic.plain_config(cfg), 'train', 1, str(tmp_path))
+  infos = synthetic.scene_samples(job)
   for info in infos:
     a = np.load(os.path.join(cfg.root, info['occ_path']))
     np.testing.assert_array_equal(a, np.load(os.path.join(tmp_path, info['occ_path'])))
@@ -160,5 +161,5 @@ def test_cli(tmp_path):
     '  c = synthetic_tiny.get_config()\n'
     '  c.data.synthetic.num_train, c.data.synthetic.num_val = 1, 1\n'
     '  return c\n')
-  synthetic.main(['--config', str(cfg_file), '--root', str(tmp_path / 'out'), '--workers', '1'])
+  synthetic_cli.main(['--config', str(cfg_file), '--root', str(tmp_path / 'out'), '--workers', '1'])
   assert (tmp_path / 'out' / 'infos_train.pkl').is_file() and (tmp_path / 'out' / 'infos_val.pkl').is_file()

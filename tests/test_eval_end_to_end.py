@@ -20,7 +20,7 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-import eval as eval_cli  # noqa: E402  pylint: disable=wrong-import-position
+from vggt_occ_jax.train import eval_job  # noqa: E402
 from configs import synthetic_tiny  # noqa: E402  pylint: disable=wrong-import-position
 
 
@@ -62,9 +62,9 @@ def checkpointed(tmp_path_factory):
 
 def test_eval_writes_json_markdown_and_pngs(checkpointed):
   cfg, run = checkpointed
-  cfg = eval_cli.eval_config(cfg)
+  cfg = eval_job.eval_config(cfg)
   out = os.path.join(cfg.workdir, 'eval_out')
-  m = eval_cli.run_eval(cfg, split='val', step='latest', visualize=2, out=out, progress=False, run=run)
+  m = eval_job.run_eval(cfg, split='val', step='latest', visualize=2, out=out, progress=False, run=run)
   assert m['num_samples'] == 3 and m['num_frames'] == 1 and m['step'] == 0
   with open(os.path.join(out, 'val_T1_step0.json'), encoding='utf-8') as f:
     saved = json.load(f)

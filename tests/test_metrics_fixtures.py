@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 from conftest import fixture_params, occ_fixtures
 
-from vggt_occ_jax import evaluation
+from vggt_occ_jax import metrics as metrics_lib
 
-_counts = jax.jit(evaluation.confusion_counts)
+_counts = jax.jit(metrics_lib.confusion_counts)
 
 
 @pytest.mark.parametrize('path', fixture_params(occ_fixtures('metrics')))
 def test_metrics_match_fixture(path):
   d = np.load(path)
-  metrics = evaluation.OccMetrics()
+  metrics = metrics_lib.OccMetrics()
   for s in range(d['gt'].shape[0]):
     counts = np.asarray(_counts(jnp.asarray(d['pred'][s]), jnp.asarray(d['gt'][s])))
     np.testing.assert_array_equal(counts, d['per_sample_scores'][s])
@@ -37,7 +37,7 @@ def test_streaming_batched_update_equals_per_sample():
   rng = np.random.default_rng(0)
   gt = rng.choice([0, 1, 2, 5, 255], size=(3, 6, 6, 2)).astype(np.uint8)
   pred = rng.integers(0, 17, size=gt.shape)
-  a, b = evaluation.OccMetrics(), evaluation.OccMetrics()
+  a, b = metrics_lib.OccMetrics(), metrics_lib.OccMetrics()
   a.update(pred, gt)
   for s in range(3):
     b.update(pred[s:s + 1], gt[s:s + 1])
@@ -50,7 +50,7 @@ def test_absent_class_conventions_and_table():
   pred = np.zeros_like(gt)
   pred[0, :2] = 1
   pred[0, 3, 3, 1] = 2        # class 2 predicted, never in GT
-  m = evaluation.OccMetrics()
+  m = metrics_lib.OccMetrics()
   m.update(pred, gt)
   s = m.compute()
   assert s['per_class'][0] == 1.0 and s['per_class'][1] == 0.0 and np.isnan(s['per_class'][2])

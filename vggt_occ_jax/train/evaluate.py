@@ -1,7 +1,7 @@
 """Evaluation over a split: a jitted step (argmax of the finest logits -> confusion counts), summed on device.
 
 `evaluate(model_or_state, loader)` streams a loader (T = 1 or 2 cameras sets per sample, whatever the loader
-yields), accumulates `evaluation.confusion_counts` on device, and returns the SurroundOcc metrics dict.
+yields), accumulates `metrics.confusion_counts` on device, and returns the SurroundOcc metrics dict.
 `make_predict_fn` is the same forward pass returning the predictions (and the fusion gates) for pictures.
 """
 
@@ -13,11 +13,11 @@ import numpy as np
 import tqdm
 from flax import nnx
 
-from vggt_occ_jax import evaluation
+from vggt_occ_jax import metrics as metrics_lib
 
 NUM_CAMERAS = 6
-NUM_CLASSES = evaluation.NUM_CLASSES
-IGNORE = evaluation.IGNORE
+NUM_CLASSES = metrics_lib.NUM_CLASSES
+IGNORE = metrics_lib.IGNORE
 INT32_MAX = 2**31 - 1
 MODEL_KEYS = ("images", "intrinsics", "lidar2cam")
 
@@ -76,7 +76,7 @@ def make_eval_step(graphdef: nnx.GraphDef) -> Callable:
   def step(states, counts, inputs, occ):
     logits = _forward(graphdef, states, inputs, False)["logits"][-1]
     pred = jnp.argmax(logits, axis=-1).astype(jnp.int32)
-    return counts + evaluation.confusion_counts(pred, occ).astype(counts.dtype)
+    return counts + metrics_lib.confusion_counts(pred, occ).astype(counts.dtype)
 
   return jax.jit(step, donate_argnums=1)
 
@@ -134,14 +134,14 @@ def evaluate(model_or_state, loader: Iterable[dict], *, num_batches: int | None 
     voxels += batch_voxels
   bar.close()
   counts = total + _to_host(counts)
-  result = evaluation.iou_from_counts(counts)
+  result = metrics_lib.iou_from_counts(counts)
   return dict(iou=result["iou"], miou=result["miou"], per_class=[float(v) for v in result["per_class"]],
               counts=counts.tolist(), num_samples=num_samples, num_frames=num_frames)
 
 
 def results_table(rows: dict[str, dict]) -> str:
   """Markdown table in the paper's Table 1 layout (percent): name -> dict(iou, miou, per_class [16])."""
-  head = ["Method", "IoU", "mIoU", *evaluation.TABLE_HEADERS]
+  head = ["Method", "IoU", "mIoU", *metrics_lib.TABLE_HEADERS]
   lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
   for name, r in rows.items():
     vals = [f"{100 * float(v):.2f}" for v in (r["iou"], r["miou"], *r["per_class"])]

@@ -14,7 +14,7 @@ import ml_collections
 import numpy as np
 import tqdm
 
-from vggt_occ_jax import evaluation
+from vggt_occ_jax import metrics as metrics_lib
 
 NUM_CLASSES = 17
 IGNORE = 255
@@ -92,9 +92,9 @@ def class_prior(data_cfg: ml_collections.ConfigDict, *, progress: bool = True) -
 
 
 def prior_metrics(data_cfg: ml_collections.ConfigDict, split: str = "val", *, progress: bool = True) -> dict:
-  """Metrics (evaluation.OccMetrics.compute() dict) of the train-split prior evaluated on `split`."""
+  """Metrics (metrics.OccMetrics.compute() dict) of the train-split prior evaluated on `split`."""
   prior = class_prior(data_cfg, progress=progress)
-  metrics = evaluation.OccMetrics()
+  metrics = metrics_lib.OccMetrics()
   for occ in split_labels(data_cfg, split, progress=progress, desc=f"prior[{split}]"):
     metrics.update(np.broadcast_to(prior, occ.shape), occ)
   return metrics.compute()

@@ -1,0 +1,108 @@
+"""The evaluation job behind eval.py: restore a checkpoint's EMA model, evaluate a split, write the results.
+
+  cfg = eval_config(cfg, workdir, num_frames)      # val-style batches, T overridden
+  metrics = run_eval(cfg, split='val', step='best', visualize=4)
+
+`restore_ema` gives the EMA model of a checkpoint as (graphdef, states) for any other use (pictures, predictions).
+"""
+
+import json
+import os
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+
+from vggt_occ_jax.data import pipeline
+from vggt_occ_jax.train import checkpoint as ckpt_lib
+from vggt_occ_jax.train import evaluate as eval_lib
+from vggt_occ_jax.train import loop
+from vggt_occ_jax.train import mesh as mesh_lib
+from vggt_occ_jax.viz import report
+
+
+def eval_config(cfg, workdir: str | None = None, num_frames: int | None = None):
+  """The config for evaluation: workdir and T overridden, val-style batches (one micro-batch)."""
+  cfg = ml_collections.ConfigDict(cfg.to_dict())
+  if workdir:
+    cfg.workdir = workdir
+  if num_frames:
+    cfg.data.num_frames = int(num_frames)
+  cfg.data.batch_size = max(cfg.data.batch_size // cfg.train.accum_steps, 1)
+  return cfg
+
+
+def restore_ema(cfg, step: str = 'best', run=None):
+  """-> (graphdef, states, step, run): the EMA model of `step` ('best', 'latest' or an int) in cfg.workdir.
+
+  `run` (a `loop.setup(cfg, ...)` result) gives the abstract state and shardings; built when None.
+  """
+  run = run or loop.setup(cfg, loop.occupancy_task())
+  ckpt = ckpt_lib.Checkpointer(cfg.workdir, async_save=False)
+  try:
+    if step == 'best':
+      chosen = ckpt.best_step() if ckpt.best_step() is not None else ckpt.latest_step()
+    elif step == 'latest':
+      chosen = ckpt.latest_step()
+    else:
+      chosen = int(step)
+    if chosen is None:
+      raise FileNotFoundError(f'no checkpoint under {ckpt.directory}')
+    state, frozen = ckpt.restore(mesh_lib.abstract(run.state, run.state_shardings),
+                                 mesh_lib.abstract(run.frozen, run.frozen_shardings), step=chosen)
+  finally:
+    ckpt.close()
+  graphdef, states = eval_lib.ema_model_state(run.graphdef, state, run.frozen if frozen is None else frozen)
+  return graphdef, states, int(chosen), run
+
+
+def write_visualizations(graphdef, states, loader, num: int, out_dir: str, *, put_batch=None,
+                         split: str = 'val') -> list[str]:
+  """PNG per sample for the first `num` samples of `loader` (viz.report layout); returns the paths."""
+  predict = eval_lib.make_predict_fn(graphdef, return_gates=True)
+  put = put_batch or (lambda b: jax.tree.map(jnp.asarray, b))
+  paths, pad_to = [], None
+  for batch in loader:
+    n = int(batch['occ'].shape[0])
+    pad_to = pad_to or n  # one compiled shape, divisible over the mesh like the first batch
+    padded = eval_lib.pad_batch({k: batch[k] for k in (*eval_lib.MODEL_KEYS, 'occ')}, pad_to)
+    out = jax.device_get(predict(states, eval_lib.model_inputs(put(padded))))
+    for b in range(min(n, num - len(paths))):
+      index = int(batch['index'][b]) if 'index' in batch else len(paths)
+      img = report.sample_report(
+          np.asarray(batch['images'][b]), [p[b] for p in out['pred']], np.asarray(batch['occ'][b]),
+          [g[b] for g in out.get('gates', [])], title=f'{split} sample {index}')
+      path = os.path.join(out_dir, f'sample_{index:05d}.png')
+      report.write_png(path, img)
+      paths.append(path)
+    if len(paths) >= num:
+      break
+  return paths
+
+
+def run_eval(cfg, *, split: str = 'val', step: str = 'best', visualize: int = 0, out: str | None = None,
+             num_batches: int | None = None, progress: bool = True, run=None) -> dict:
+  """Restores, evaluates and writes JSON + markdown (+ PNGs); returns the metrics dict with the paths."""
+  graphdef, states, chosen, run = restore_ema(cfg, step, run)
+  put = lambda b: mesh_lib.shard_batch(b, run.batch_sharding)
+  loader = lambda: pipeline.make_loader(cfg.data, split, seed=0, shuffle=False, num_epochs=1)
+  T = int(cfg.data.num_frames)
+  metrics = eval_lib.evaluate((graphdef, states), loader(), num_batches=num_batches, put_batch=put,
+                              progress=progress, desc=f'eval[{split}, T={T}]')
+  name = f'{split}_T{T}_step{chosen}'
+  out = out or os.path.join(cfg.workdir, 'eval')
+  os.makedirs(out, exist_ok=True)
+  label = f'VGGT-Occ (T={T}, EMA, step {chosen})'
+  table = eval_lib.results_table({label: metrics})
+  metrics.update(split=split, step=chosen, workdir=os.path.abspath(cfg.workdir))
+  with open(os.path.join(out, name + '.json'), 'w', encoding='utf-8') as f:
+    json.dump(metrics, f, indent=2)
+  with open(os.path.join(out, name + '.md'), 'w', encoding='utf-8') as f:
+    f.write(f'# {split} split, T={T}, {metrics["num_samples"]} samples, checkpoint step {chosen}\n\n{table}\n')
+  metrics['table'] = table
+  metrics['files'] = [os.path.join(out, name + ext) for ext in ('.json', '.md')]
+  if visualize > 0:
+    metrics['files'] += write_visualizations(graphdef, states, loader(), visualize, os.path.join(out, name),
+                                             put_batch=put, split=split)
+  return metrics
