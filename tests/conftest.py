@@ -2,9 +2,11 @@
 
 Fixture-driven tests find their data through ``VGGT_OCC_FIXTURES`` (default ``../shared/fixtures``
 relative to the repository root) and are parametrised over every fixture found, so a new fixture
-dropped into that folder is picked up with no code change.
+dropped into that folder is picked up with no code change. A search that finds nothing gives one failing test
+naming the folder and the pattern: a checkout without the upstream fixtures must not pass.
 """
 
+import json
 import os
 import pathlib
 
@@ -19,26 +21,70 @@ def fixtures_dir() -> pathlib.Path:
   return pathlib.Path(os.environ.get("VGGT_OCC_FIXTURES", REPO_ROOT.parent / "shared" / "fixtures"))
 
 
-def occ_fixtures(kind: str) -> list[pathlib.Path]:
-  """All ``occ/<kind>_*.npz`` files, sorted."""
-  return sorted((fixtures_dir() / "occ").glob(f"{kind}_*.npz"))
+class Found(list):
+  """Fixture paths found by one search; ``pattern`` says where they were looked for (named when none is found)."""
+
+  def __init__(self, paths, pattern: str):
+    super().__init__(paths)
+    self.pattern = pattern
+
+  def __getitem__(self, index):
+    item = super().__getitem__(index)
+    return Found(item, self.pattern) if isinstance(index, slice) else item
 
 
-def vggt_fixture_dirs() -> list[pathlib.Path]:
-  """All ``vggt/*/`` folders that hold a ``config.json``."""
-  return sorted(p.parent for p in (fixtures_dir() / "vggt").glob("*/config.json"))
+def find(pattern: str, keep=lambda path: True) -> Found:
+  """Sorted paths under the fixtures folder matching a glob ``pattern`` (and ``keep``), e.g. ``occ/sca_*.npz``."""
+  root = fixtures_dir()
+  return Found(sorted(p for p in root.glob(pattern) if keep(p)), f"{root}/{pattern}")
 
 
-def vggt_aggregator_dirs() -> list[pathlib.Path]:
+def occ_fixtures(kind: str) -> Found:
+  """All ``occ/<kind>_*.npz`` files."""
+  return find(f"occ/{kind}_*.npz")
+
+
+def vggt_fixture_dirs(keep=lambda config: True) -> Found:
+  """The ``vggt/*/`` folders that hold a ``config.json`` (whose parsed content passes ``keep``)."""
+  found = find("vggt/*/config.json", lambda p: keep(json.loads(p.read_text())))
+  return Found([p.parent for p in found], found.pattern)
+
+
+def vggt_aggregator_dirs() -> Found:
   """The ``vggt/*/`` fixtures of aggregators (config.json with ``aggregator_kwargs``; dpt_* hold DPT heads)."""
-  import json
+  found = vggt_fixture_dirs(lambda config: "aggregator_kwargs" in config)
+  found.pattern += " with aggregator_kwargs"
+  return found
 
-  return [d for d in vggt_fixture_dirs() if "aggregator_kwargs" in json.loads((d / "config.json").read_text())]
+
+class MissingFixture:
+  """The parameter a test gets when its fixtures are missing: any use of it, and the test itself, fail."""
+
+  def __init__(self, pattern: str):
+    self.message = f"no upstream fixture found: expected {pattern} (set VGGT_OCC_FIXTURES to the fixtures folder)"
+
+  def fail(self, *_):
+    pytest.fail(self.message, pytrace=False)
+
+  def __getattr__(self, name):
+    if name.startswith("__"):
+      raise AttributeError(name)
+    self.fail()
+
+  __truediv__ = __fspath__ = __iter__ = __getitem__ = fail
 
 
-def fixture_params(paths):
-  """pytest params with readable ids; fails loudly (not skips) when no fixture exists."""
-  paths = list(paths)
-  if not paths:
-    return [pytest.param(None, marks=pytest.mark.xfail(reason=f"no fixtures under {fixtures_dir()}", strict=True))]
-  return [pytest.param(p, id=p.stem if p.is_file() else p.name) for p in paths]
+def fixture_params(found: Found, ids=None):
+  """pytest params, one per fixture found (ids: the path's stem, or ``ids(item)``); none found is a failing test."""
+  if not found:
+    return [pytest.param(MissingFixture(found.pattern), id="MISSING")]
+  name = ids or (lambda p: p.stem if p.is_file() else p.name)
+  return [pytest.param(p, id=name(p)) for p in found]
+
+
+@pytest.fixture(autouse=True)
+def _fail_without_fixtures(request):
+  """Fails a test parametrised over fixtures when none was found (a skip would let the suite pass unchecked)."""
+  for value in getattr(getattr(request.node, "callspec", None), "params", {}).values():
+    if isinstance(value, MissingFixture):
+      pytest.fail(value.message, pytrace=False)

@@ -86,11 +86,7 @@ def test_verify_fails_outside_tolerance(capsys):
   assert capsys.readouterr().out.strip().splitlines()[-1].startswith("max_abs_err=")
 
 
-def _dpt_dirs():
-  return [d for d in vggt_fixture_dirs() if "heads" in json.loads((d / "config.json").read_text())]
-
-
-@pytest.mark.parametrize("dpt_dir", fixture_params(_dpt_dirs()))
+@pytest.mark.parametrize("dpt_dir", fixture_params(vggt_fixture_dirs(lambda config: "heads" in config)))
 def test_heads_convert_with_the_aggregator(dpt_dir, tmp_path):
   """A checkpoint with aggregator + DPT heads -> one converted DIR; each head loads back unchanged."""
   heads = json.loads((dpt_dir / "config.json").read_text())["heads"]
@@ -98,7 +94,7 @@ def test_heads_convert_with_the_aggregator(dpt_dir, tmp_path):
   agg = next((d for d in vggt_aggregator_dirs()
               if {2 * AggregatorConfig.from_json(d / "config.json").embed_dim} == dim_in), None)
   if agg is None:
-    pytest.skip(f"no aggregator fixture with 2C in {dim_in}")
+    pytest.fail(f"no aggregator fixture with 2 x embed_dim in {dim_in} under {dpt_dir.parent}", pytrace=False)
   names = [h for h in heads if h in core.HEADS]
   merged = {**load_file(agg / "weights.safetensors"), **load_file(dpt_dir / "weights.safetensors")}
   save_file({k: v for k, v in merged.items() if k.split(".")[0] in ("aggregator", *{n.split(".")[0] for n in names})},

@@ -12,10 +12,11 @@ import ml_collections
 import numpy as np
 import pytest
 
-from conftest import fixture_params, fixtures_dir
+from conftest import Found, find, fixture_params, fixtures_dir
 from vggt_occ_jax.data import augment, rig, surroundocc
 
-DEMOS = sorted(p.parent for p in fixtures_dir().glob('nuscenes_*/reference.npz'))
+_FOUND = find('nuscenes_*/reference.npz')
+DEMOS = Found([p.parent for p in _FOUND], _FOUND.pattern)
 GRID = (200, 200, 16)
 PC_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
 # float32 K / lidar2cam (what the batch holds) projected in float64: the reference's own f32 check is 3e-4 px.

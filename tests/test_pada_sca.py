@@ -69,12 +69,10 @@ def test_query_chunks_equal_one_pass(path):
   np.testing.assert_allclose(chunked, d["output"], rtol=1e-5, atol=1e-5 * np.abs(d["output"]).max())  # as above
 
 
-def test_rig_cameras_reproduce_point_sampling():
+@pytest.mark.parametrize("path", fixture_params(occ_fixtures("sca")))
+def test_rig_cameras_reproduce_point_sampling(path):
   """K and lidar2cam of the real rig (not lidar2img) give SurroundOcc's reference_points_cam and mask."""
-  paths = occ_fixtures("sca")
-  if not paths:
-    pytest.skip("no sca fixture")
-  d = np.load(paths[0])
+  d = np.load(path)
   rig = json.loads((fixtures_dir() / "occ" / "nuscenes_rig_demo.json").read_text())
   names = rig["camera_order"]
   cam = PinholeCamera(jnp.asarray([rig["cams"][c]["cam2img"] for c in names], jnp.float32),

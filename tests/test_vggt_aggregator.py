@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import fixture_params, vggt_aggregator_dirs
+from conftest import find, fixture_params, vggt_aggregator_dirs
 from flax import nnx
 
 from vggt_occ_jax.models.vggt.dinov2 import normalize_images
@@ -53,10 +53,17 @@ def test_outputs_match_reference(case):
     np.testing.assert_allclose(out, ref[name], rtol=0, atol=ATOL, err_msg=name)
 
 
+@pytest.mark.parametrize("path", fixture_params(find("vggt/*/debug.npz")))
+def test_debug_fixtures_exist(path):
+  """The official intermediates (debug.npz) that test_dino_intermediates_match_debug compares against."""
+  assert "rope_pos" in np.load(path).files
+
+
 def test_dino_intermediates_match_debug(case):
+  """Per fixture that has a debug.npz (test_debug_fixtures_exist fails when none has)."""
   d, model, images, _, _ = case
   if not (d / "debug.npz").exists():
-    pytest.skip("no debug.npz")
+    pytest.skip(f"{d.name} has no debug.npz")
   dbg = np.load(d / "debug.npz")
   b, s, h, w, _ = images.shape
   vit = model.patch_embed

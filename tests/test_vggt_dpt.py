@@ -8,21 +8,21 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from conftest import fixture_params, vggt_fixture_dirs
+from conftest import Found, fixture_params, vggt_fixture_dirs
 from vggt_occ_jax.models.vggt import dpt
 from weights_convert import load_into
 
 
-def _dpt_cases():
-  cases = []
-  for d in vggt_fixture_dirs():
-    heads = json.loads((d / "config.json").read_text()).get("heads", {})
-    cases += [(d, name) for name in heads]
-  return cases
+_DPT_DIRS = vggt_fixture_dirs(lambda config: "heads" in config)
+_DPT_DIRS.pattern += " with heads"
+
+
+def _dpt_cases() -> Found:
+  cases = [(d, name) for d in _DPT_DIRS for name in json.loads((d / "config.json").read_text())["heads"]]
+  return Found(cases, _DPT_DIRS.pattern)
 
 
 CASES = _dpt_cases()
-_DPT_DIRS = sorted({d for d, _ in CASES})
 
 
 def _build(d, name, dtype=jnp.float32):
@@ -38,8 +38,7 @@ def _inputs(d):
   return tokens, tuple(z["images"].shape[-2:]), int(z["patch_start_idx"])
 
 
-@pytest.mark.parametrize("case", fixture_params(CASES) if not CASES else
-                         [pytest.param(c, id=f"{c[0].name}-{c[1]}") for c in CASES])
+@pytest.mark.parametrize("case", fixture_params(CASES, ids=lambda c: f"{c[0].name}-{c[1]}"))
 def test_dpt_head_matches_fixture(case):
   d, name = case
   head = _build(d, name)
@@ -97,10 +96,9 @@ def test_bilinear_align_corners_matches_torch(src, dst):
   np.testing.assert_allclose(dpt.resize_bilinear_align_corners(jnp.asarray(x), dst), want, atol=1e-6)
 
 
-def test_bf16_close_to_fp32():
-  if not CASES:
-    pytest.skip("no DPT fixture")
-  d, name = CASES[0]
+@pytest.mark.parametrize("case", fixture_params(CASES[:1], ids=lambda c: f"{c[0].name}-{c[1]}"))
+def test_bf16_close_to_fp32(case):
+  d, name = case
   tokens, hw, psi = _inputs(d)
   run = nnx.jit(lambda m, t: m.pyramid(t, hw, psi)[-1])
   a = run(_build(d, name), tokens)

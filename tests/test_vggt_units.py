@@ -6,7 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import fixture_params, fixtures_dir, vggt_aggregator_dirs
+from conftest import Found, find, fixture_params, fixtures_dir, vggt_aggregator_dirs
 from flax import nnx
 from jax.test_util import check_grads
 
@@ -25,7 +25,7 @@ TINY = AggregatorConfig(img_size=42, embed_dim=32, depth=2, num_heads=4, num_reg
 def _interp_cases():
   path = UNIT / "pos_embed_interp.npz"
   if not path.exists():
-    return fixture_params([])
+    return fixture_params(Found([], str(path)))
   cases = json.loads(bytes(np.load(path)["cases_json"]).decode())
   return [pytest.param(c, id=f"case{c['case']:02d}_{c['out_grid'][0]}x{c['out_grid'][1]}") for c in cases]
 
@@ -47,7 +47,7 @@ def test_pos_embed_interpolation_matches_torch(case):
 def _rope_cases():
   path = UNIT / "rope.npz"
   if not path.exists():
-    return fixture_params([])
+    return fixture_params(Found([], str(path)))
   n = len([k for k in np.load(path).files if k.endswith("_out")])
   return [pytest.param(i, id=f"rope{i}") for i in range(n)]
 
@@ -62,10 +62,10 @@ def test_rope_matches_torch(i):
   np.testing.assert_allclose(out, data[f"case_{i}_out"], rtol=0, atol=1e-5)
 
 
-@pytest.mark.parametrize("fixture", fixture_params(vggt_aggregator_dirs()))
+@pytest.mark.parametrize("fixture", fixture_params(find("vggt/*/debug.npz", lambda p: "rope_pos" in np.load(p).files)))
 def test_rope_positions_match_fixture(fixture):
-  if not (fixture / "debug.npz").exists() or "rope_pos" not in np.load(fixture / "debug.npz").files:
-    pytest.skip("fixture has no rope_pos debug output")
+  """Every aggregator fixture whose debug.npz holds the official rope positions."""
+  fixture = fixture.parent
   cfg = AggregatorConfig.from_json(fixture / "config.json")
   want = np.load(fixture / "debug.npz")["rope_pos"]
   images_shape = np.load(fixture / "inputs.npz")["images"].shape
