@@ -21,7 +21,7 @@ EFFECTIVE_BATCH = 36
 
 
 def get_config() -> ml_collections.ConfigDict:
-  """The paper's configuration (every key of the schema in INTERFACES.md)."""
+  """The paper's configuration (every key of the schema)."""
   config = ml_collections.ConfigDict()
   config.seed = 0
   config.workdir = 'runs/surroundocc_nuscenes'
@@ -87,10 +87,8 @@ def get_config() -> ml_collections.ConfigDict:
   head.pada.stage1 = True
   head.pada.stage2 = True
   head.pada.stage3 = True
-  # Memory (measured with bench/head.py's compile, paper head fwd+bwd, batch 1, CPU fp32): PA-DA runs 5000 queries
-  # at a time (S0 2 chunks, S1 16) and every per-voxel part (block MLPs, PatchSplit, fusion norm, heads) in slabs
-  # of <= 40000 voxels; both count the batch's. XLA temp 22.3 GB (query_chunk 10000, unchunked MLPs, head.remat)
-  # -> 7.8 GB; 10000 / 80000 give 10.9 / 12.6 GB. head.remat then saves nothing (7.80 vs 7.76 GB), so it stays off.
+  # Memory switches (README, "Memory"): PA-DA runs at most this many queries at a time, and every per-voxel part
+  # (block MLPs, PatchSplit, fusion norm, heads) in slabs of at most mlp_chunk voxels; both count the batch's.
   head.pada.query_chunk = 5000
   head.mlp_chunk = 40000
   head.fusion = 'channel_dw'  # 'none'|'add'|'scalar'|'channel'|'channel_dw'|'unet'
@@ -119,8 +117,8 @@ def get_config() -> ml_collections.ConfigDict:
   train.scale_weights = (0.5, 0.75, 1.0)
   train.label_smoothing = 0.1
   # 1: one Lovasz over the whole micro-batch. Set it to the number of data shards (it must divide the micro-batch)
-  # for one Lovasz per device as the reference's DDP runs do: on 8 devices the step then plans 20.9 instead of
-  # 25.7 GiB temp per device, because the finest-scale Lovasz inputs are no longer all-gathered to be sorted.
+  # for one Lovasz per device, as SurroundOcc's DDP runs do: the finest-scale Lovasz inputs are then sorted on
+  # their own device instead of all-gathered.
   train.lovasz_groups = 1
 
   config.mesh = ml_collections.ConfigDict()

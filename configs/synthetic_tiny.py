@@ -23,9 +23,7 @@ def get_config() -> ml_collections.ConfigDict:
   data.val_info = 'infos_val.pkl'
   data.image_size = (112, 196)
   data.grid_size = (32, 32, 8)
-  # 2 samples per step: at a fixed CPU budget, twice the updates of batch 4 learn faster (+2.3 val mIoU
-  # at equal samples seen).
-  data.batch_size = 2
+  data.batch_size = 2  # at a fixed CPU budget, more updates of batch 2 learn faster than batch 4 (README)
   data.num_workers = 0
   data.skip_bad_samples = False
   data.synthetic.num_train = 256
@@ -46,15 +44,11 @@ def get_config() -> ml_collections.ConfigDict:
   enc.frozen = False
   model.neck.features = 32
   model.neck.out_channels = (16, 32, 64, 64)
-  # S1 at 64 channels (S2 32): each S1 voxel carries its 8 S2 children through PatchSplit (+1.6 val mIoU against 32
-  # at 150 steps, for ~20 % more time per step).
-  model.head.dims = (32, 64, 32)
+  model.head.dims = (32, 64, 32)  # S1 wider than S2: each S1 voxel carries its 8 S2 children through PatchSplit
   model.head.pada.num_points = 2
 
   train = config.train
-  # Sized for ~9 min of training on 2 quiet CPU cores (~0.8-0.9 s per step), the whole job for well under 15.
-  # Val mIoU over the prior: +10.7 at 500 steps, +12.3 at 650.
-  train.steps = 600
+  train.steps = 600  # ~9 min on 2 CPU cores; the whole main job well under 15 (README)
   train.lr = 1e-3
   train.warmup_steps = 30
   train.end_lr = 1e-5

@@ -26,7 +26,7 @@ from vggt_occ_jax.models.vggt.dinov2 import DinoEncoder, DinoViT
 from weights_convert import io, keymap
 
 AGGREGATOR = "aggregator"
-# VGGT's DPT heads: constructor kwargs besides dim_in = 2 * embed_dim (reference section 6).
+# VGGT's DPT heads (facebookresearch/vggt@44b3afb, vggt/models/vggt.py): constructor kwargs besides dim_in = 2 * embed_dim.
 HEADS = {
   "point_head": dict(output_dim=4, activation="inv_log", conf_activation="expp1"),
   "depth_head": dict(output_dim=2, activation="exp", conf_activation="expp1"),

@@ -10,7 +10,8 @@ CAM_NAMES = ('CAM_FRONT', 'CAM_FRONT_RIGHT', 'CAM_FRONT_LEFT', 'CAM_BACK', 'CAM_
 
 # nuScenes sample ca9a282c9e77460f8360f564131a8af5 (log n015-2018-07-24-11-22-45+0800), SurroundOcc order:
 # (f, cx, cy) of cam_intrinsic at 1600x900, sensor2lidar_rotation (column form), sensor2lidar_translation (m).
-# Source: shared/fixtures/occ/nuscenes_rig_demo.json (tests check these against it).
+# From mmdetection3d@fe25f7a demo/data/nuscenes (v1.0-mini); tests/test_data_nuscenes.py checks them against the
+# upstream rig fixture.
 RIG_IMAGE_HW = (900, 1600)
 _RIG = (
   ((1266.417203046554, 816.2670197447984, 491.50706579294757),

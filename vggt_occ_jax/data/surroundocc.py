@@ -1,6 +1,7 @@
 """Reader of the SurroundOcc-nuScenes layout: info .pkl, six camera images, sparse occupancy GT .npy.
 
-Reference: shared/reference/surroundocc_reference.md section 1. A sample is a dict of numpy arrays:
+Follows SurroundOcc@419bf5b (tools/data_converter/nuscenes_converter.py, datasets/nuscenes_occupancy_dataset.py).
+A sample is a dict of numpy arrays:
   images     uint8   [S,H,W,3]  RGB at the model input size (H, W); S = T*6, current time's six cameras first
   intrinsics float32 [S,3,3]    K for (H, W)
   lidar2cam  float32 [S,4,4]    current LiDAR frame -> camera (column vectors)
@@ -87,7 +88,7 @@ def dense_to_sparse(dense) -> np.ndarray:
 
 
 def lidar2cam_current(cam) -> np.ndarray:
-  """[4,4] from the info's sensor2lidar_* exactly as SurroundOcc's get_data_info (reference 1.2)."""
+  """[4,4] from the info's sensor2lidar_* exactly as SurroundOcc's get_data_info."""
   r_l2c = np.linalg.inv(np.asarray(cam['sensor2lidar_rotation'], np.float64))
   out = np.eye(4)
   out[:3, :3] = r_l2c

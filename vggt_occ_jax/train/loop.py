@@ -1,7 +1,7 @@
 """The training loop: set-up (model, mesh, shardings, state), the step loop, validation, checkpoints.
 
   task = occupancy_task()                 # VGGTOcc + occupancy loss + grain loaders (the real pieces)
-  result = train(cfg, task, resume=True)  # -> dict(state, frozen, graphdef, val, steps)
+  result = train(cfg, task, resume=True)  # -> dict(run (a Run), val (last val metrics), steps_per_s)
 
 A `Task` bundles what is model/data specific, so the same loop trains anything with that interface.
 `hooks` are called as hook(step, state) after every step (step = steps done), e.g. for tests or profiling.
@@ -66,7 +66,7 @@ def _val_data_cfg(cfg: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
 
 
 def occupancy_task() -> Task:
-  """The real pieces: VGGTOcc, its trainable filter, the occupancy loss and D's grain loaders."""
+  """The real pieces: VGGTOcc, its trainable filter, the occupancy loss and the grain loaders of data.pipeline."""
   from vggt_occ_jax.data import pipeline  # pylint: disable=g-import-not-at-top
   from vggt_occ_jax.models.occ import model as model_lib  # pylint: disable=g-import-not-at-top
 
@@ -144,7 +144,7 @@ def _check_finite(step: int, metrics: dict, max_bad: int):
 
 
 def validate(run: Run, task: Task, *, eval_step=None, progress: bool = True) -> dict:
-  """E2's evaluate over the val split with the EMA params (sharded like the train batch)."""
+  """`evaluate.evaluate` over the val split with the EMA params (sharded like the train batch)."""
   from vggt_occ_jax.train import evaluate as eval_lib  # pylint: disable=g-import-not-at-top
   cfg = run.cfg
   num_batches = None if cfg.train.eval_batches < 0 else int(cfg.train.eval_batches)

@@ -20,6 +20,7 @@ import numpy as np
 from flax import nnx
 
 from vggt_occ_jax.models import linear as linear_lib
+from vggt_occ_jax.models.occ.pada import PADA
 
 
 # 'auto': shifted sums on CPU, lax grouped conv elsewhere; 'conv' / 'shifted' force one (benchmarks).
@@ -158,7 +159,6 @@ class CrossBlock(nnx.Module):
 
   def __init__(self, dim: int, *, num_levels: int, pada_cfg, ffn_ratio: float = 4.0, chunk: int | None = None,
                dtype=jnp.float32, rngs: nnx.Rngs):
-    from vggt_occ_jax.models.occ.pada import PADA  # helper B's module
     kw = pada_cfg.to_dict() if hasattr(pada_cfg, 'to_dict') else dict(pada_cfg)
     self.chunk = chunk
     self.attn = PADA(dim, num_levels=num_levels, dtype=dtype, rngs=rngs, **kw)

@@ -17,6 +17,7 @@ from flax import nnx
 from vggt_occ_jax.geometry.cameras import PinholeCamera
 from vggt_occ_jax.models.occ.decoder import OccDecoder
 from vggt_occ_jax.models.vggt.config import AggregatorConfig
+from vggt_occ_jax.models.vggt.dpt import DPTHead
 
 DTYPES = dict(float32=jnp.float32, bfloat16=jnp.bfloat16)
 
@@ -94,7 +95,6 @@ class VGGTOcc(nnx.Module):
 
 def build_neck(model_cfg, dim_in: int, *, dtype, rngs: nnx.Rngs):
   """The DPT neck (VGGT DPTHead layout, so depth_head weights load) over ``model.encoder.layers``."""
-  from vggt_occ_jax.models.vggt.dpt import DPTHead  # helper A2's module
   neck = model_cfg.neck
   return DPTHead(dim_in, features=neck.features, out_channels=tuple(neck.out_channels),
                  intermediate_layer_idx=tuple(model_cfg.encoder.layers), dtype=dtype, rngs=rngs)
