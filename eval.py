@@ -16,6 +16,7 @@ from absl import logging
 from ml_collections import config_flags
 
 import configs
+from vggt_occ_jax import cli
 
 _CONFIG = config_flags.DEFINE_config_file(
     'config', configs.DEFAULT,
@@ -33,10 +34,11 @@ _PROGRESS = flags.DEFINE_bool('progress', True, 'show progress bars')
 
 def main(argv):
   del argv
+  from vggt_occ_jax import config  # pylint: disable=g-import-not-at-top
   from vggt_occ_jax.train.eval_job import eval_config, run_eval  # pylint: disable=g-import-not-at-top
   if not flags.FLAGS['verbosity'].present:  # orbax logs every save at INFO; --verbosity=0 shows it
     logging.set_verbosity(logging.WARNING)
-  cfg = eval_config(_CONFIG.value, _WORKDIR.value, _NUM_FRAMES.value)
+  cfg = eval_config(config.parse(_CONFIG.value), _WORKDIR.value, _NUM_FRAMES.value)
   metrics = run_eval(cfg, split=_SPLIT.value, step=_STEP.value, visualize=_VISUALIZE.value, out=_OUT.value,
                      num_batches=None if _BATCHES.value < 0 else _BATCHES.value, progress=_PROGRESS.value)
   print(f'\n{_SPLIT.value} ({metrics["num_samples"]} samples, T={metrics["num_frames"]}):\n{metrics["table"]}')
@@ -44,4 +46,4 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  app.run(main)
+  app.run(cli.absl_main(main))

@@ -20,6 +20,7 @@ from absl import logging
 from ml_collections import config_flags
 
 import configs
+from vggt_occ_jax import cli
 
 _CONFIG = config_flags.DEFINE_config_file(
     'config', configs.DEFAULT,
@@ -57,8 +58,9 @@ def main(argv):
   from vggt_occ_jax.train import loop  # pylint: disable=g-import-not-at-top
   from vggt_occ_jax.train import prior  # pylint: disable=g-import-not-at-top
   from vggt_occ_jax.train.evaluate import results_table  # pylint: disable=g-import-not-at-top
+  from vggt_occ_jax import config  # pylint: disable=g-import-not-at-top
 
-  cfg = _CONFIG.value
+  cfg = config.parse(_CONFIG.value)
   if cfg.data.kind == 'synthetic':
     if jax.process_index() == 0:
       from vggt_occ_jax.data import synthetic  # pylint: disable=g-import-not-at-top
@@ -85,4 +87,4 @@ def main(argv):
 
 
 if __name__ == '__main__':
-  app.run(main)
+  app.run(cli.absl_main(main))

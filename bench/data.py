@@ -12,6 +12,7 @@
 """
 
 import argparse
+import dataclasses
 import json
 import machine  # bench/machine.py
 import os
@@ -28,6 +29,7 @@ import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
 from configs import surroundocc_nuscenes, synthetic_tiny  # pylint: disable=g-import-not-at-top,wrong-import-position
+from vggt_occ_jax import config  # pylint: disable=g-import-not-at-top,wrong-import-position
 from vggt_occ_jax.data import pipeline, surroundocc, synthetic  # pylint: disable=g-import-not-at-top,wrong-import-position
 
 
@@ -37,7 +39,7 @@ def _demo_root(tmp, copies):
                                          'shared' / 'fixtures'))
   demo = fixtures / 'nuscenes_demo'
   os.symlink(demo / 'samples', tmp / 'samples')
-  cfg = surroundocc_nuscenes.get_config().data
+  cfg = config.parse(surroundocc_nuscenes.get_config()).data
   labels = synthetic.voxelize(synthetic.make_scene(np.random.default_rng(0)), cfg.grid_size, cfg.pc_range)
   np.save(tmp / 'gt.npy', surroundocc.dense_to_sparse(labels))
   info = surroundocc.load_infos(demo / 'nuscenes_infos_val.pkl')[0]
@@ -45,12 +47,11 @@ def _demo_root(tmp, copies):
            for i in range(copies)]
   with open(tmp / 'infos.pkl', 'wb') as f:
     pickle.dump(dict(infos=infos, metadata=dict(version='bench')), f)
-  cfg.root, cfg.train_info, cfg.kind = str(tmp), 'infos.pkl', 'surroundocc'
-  return cfg
+  return dataclasses.replace(cfg, root=str(tmp), train_info='infos.pkl', kind='surroundocc')
 
 
 def _pipeline_rate(cfg, workers, samples, batch):
-  cfg.batch_size, cfg.num_workers = batch, workers
+  cfg = dataclasses.replace(cfg, batch_size=batch, num_workers=workers)
   it = iter(pipeline.make_loader(cfg, 'train', seed=0, shuffle=True, process_index=0, process_count=1))
   next(it)  # warm-up: worker start, first decode
   rates, cpu = [], []
@@ -68,7 +69,7 @@ def _pipeline_rate(cfg, workers, samples, batch):
 
 
 def _synthetic_rate(tmp, scenes):
-  cfg = synthetic_tiny.get_config().data
+  cfg = config.parse(synthetic_tiny.get_config()).data
   plain = synthetic.plain_config(cfg)
   synthetic.scene_samples((plain, 'train', 0, str(tmp)))  # warm-up
   rates, cpu = [], []
@@ -98,7 +99,7 @@ def main():
     cfg = _demo_root(tmp, copies=4 * args.samples)
     out = dict(
       bench='data', machine=machine.describe(), loadavg_before=os.getloadavg(), image_size=tuple(cfg.image_size),
-      grid_size=tuple(cfg.grid_size), batch=args.batch, augment=dict(cfg.augment))
+      grid_size=tuple(cfg.grid_size), batch=args.batch, augment=dataclasses.asdict(cfg.augment))
     for w in (0, 2):
       out[f'pipeline_{w}_workers'] = _pipeline_rate(cfg, w, args.samples, args.batch)
     (tmp / 'syn').mkdir()

@@ -10,7 +10,6 @@ returning the DPT layers (4, 11, 17, 23). Prints one JSON object (sizes in MiB).
 import argparse
 import json
 import machine  # bench/machine.py
-import os
 import resource
 import time
 

@@ -11,7 +11,6 @@ the S2 queries (not part of the fusion), and the SurroundOcc counts of fixtures/
 
 import json
 import machine  # bench/machine.py
-import os
 import pathlib
 import resource
 
@@ -54,7 +53,7 @@ def module_flops(make, *shapes):
 def main():
   g = 1e-9
   blocks.DW_IMPL = 'conv'  # count the depthwise conv as one op (the GPU/TPU path), see the module docstring
-  variants = {v: module_flops(lambda r, v=v: Fusion(v, 256, 64, rngs=r), COARSE, FINE) * g for v in VARIANTS}
+  variants = {v: module_flops(lambda r, v=v: Fusion(v, 256, 64, gate_hidden=64, rngs=r), COARSE, FINE) * g for v in VARIANTS}
   lin = lambda i, o: (lambda r: nnx.Linear(i, o, rngs=r))
   breakdown = dict(
       proj_linear_256to64_at_S1=module_flops(lin(256, 64), COARSE),

@@ -17,7 +17,6 @@ machine is shared: 24 GB); the compiled FLOP count is reported too.
 import argparse
 import json
 import machine  # bench/machine.py
-import os
 import resource
 import statistics
 import subprocess
@@ -35,18 +34,21 @@ def child(dtype_name: str, mode: str, runs: int, query_chunk: int | None, mlp_ch
   from flax import nnx
 
   from configs import surroundocc_nuscenes
+  from vggt_occ_jax import config
   from vggt_occ_jax.models.occ.model import DTYPES, build_decoder, build_neck, run_head
 
-  cfg = surroundocc_nuscenes.get_config().model
+  full = surroundocc_nuscenes.get_config()
+  cfg = full.model
   cfg.dtype = dtype_name
   if query_chunk is not None:
     cfg.head.pada.query_chunk = query_chunk or None
   if mlp_chunk is not None:
     cfg.head.mlp_chunk = mlp_chunk or None
   cfg.head.remat = cfg.head.remat or remat
+  cfg = config.parse(full).model
   dtype = DTYPES[dtype_name]
   h, w = 14 * PATCH_HW[0], 14 * PATCH_HW[1]
-  dim_in = 2 * cfg.encoder.embed_dim
+  dim_in = 2 * cfg.encoder.aggregator.embed_dim
 
   def build():
     return build_neck(cfg, dim_in, dtype=dtype, rngs=nnx.Rngs(0)), build_decoder(cfg, dtype=dtype, rngs=nnx.Rngs(1))

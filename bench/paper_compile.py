@@ -40,6 +40,7 @@ def main():
   import jax  # pylint: disable=g-import-not-at-top
   import numpy as np  # pylint: disable=g-import-not-at-top
   from configs import surroundocc_nuscenes  # pylint: disable=g-import-not-at-top
+  from vggt_occ_jax import config  # pylint: disable=g-import-not-at-top
   from vggt_occ_jax.train import loop  # pylint: disable=g-import-not-at-top
 
   cfg = surroundocc_nuscenes.get_config()
@@ -49,6 +50,7 @@ def main():
   cfg.model.encoder.remat = args.remat
   cfg.model.head.remat = args.head_remat
   cfg.train.lovasz_groups = args.lovasz_groups
+  cfg = config.parse(cfg)
   t0 = time.perf_counter()
   run = loop.setup(cfg, loop.occupancy_task(), abstract=True)
   h, w = cfg.data.image_size

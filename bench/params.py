@@ -10,13 +10,13 @@ listed apart.
 
 import json
 import machine  # bench/machine.py
-import os
 import resource
 
 import jax
 from flax import nnx
 
 from configs import surroundocc_nuscenes
+from vggt_occ_jax import config
 from vggt_occ_jax.models.occ.model import NECK_UNUSED, VGGTOcc, neck_part, trainable_filter, unused_neck
 
 
@@ -25,7 +25,7 @@ def count(tree) -> int:
 
 
 def main():
-  cfg = surroundocc_nuscenes.get_config().model
+  cfg = config.parse(surroundocc_nuscenes.get_config()).model
   model = nnx.eval_shape(lambda: VGGTOcc(cfg, rngs=nnx.Rngs(0)))
   p = lambda m: count(nnx.state(m, nnx.Param))
   dec = model.decoder

@@ -41,11 +41,13 @@ def child(args):
   sys.path.insert(0, ROOT)
   import jax  # pylint: disable=g-import-not-at-top
   from configs import synthetic_tiny  # pylint: disable=g-import-not-at-top
+  from vggt_occ_jax import config  # pylint: disable=g-import-not-at-top
   from vggt_occ_jax.train import loop, mesh as mesh_lib  # pylint: disable=g-import-not-at-top
 
   cfg = synthetic_tiny.get_config()
   cfg.data.batch_size = args.batch
   cfg.mesh.fsdp = args.fsdp
+  cfg = config.parse(cfg)
   run = loop.setup(cfg, loop.occupancy_task())
   batch = mesh_lib.shard_batch(random_batch(cfg, args.batch), run.batch_sharding)
   state = run.state

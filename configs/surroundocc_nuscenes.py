@@ -8,7 +8,8 @@ accumulation, bf16 compute with fp32 master params, EMA 0.999, label smoothing 0
   python train.py --config configs/surroundocc_nuscenes.py \
     --config.model.encoder.checkpoint=weights/vggt_1b --config.data.root=data/nuscenes
 
-This file also holds the full config schema; `synthetic_tiny.py` only overrides sizes.
+This file holds every key of the schema (vggt_occ_jax/config.py types and checks them; a key missing here or
+unknown there is an error); `synthetic_tiny.py` only overrides values.
 """
 
 import ml_collections
@@ -37,6 +38,10 @@ def get_config() -> ml_collections.ConfigDict:
   data.num_frames = 1  # T; S = 6 T images per sample
   data.batch_size = EFFECTIVE_BATCH  # global samples per optimizer step (split into train.accum_steps)
   data.num_workers = 8
+  data.read_threads = 4  # grain read threads per worker
+  data.read_prefetch = config_dict.placeholder(int)  # records read ahead (None: two batches)
+  data.with_labels = True
+  data.occ_root = config_dict.placeholder(str)  # GT .npy folder (None: each info's occ_path)
   data.augment = ml_collections.ConfigDict()
   data.augment.flip = True
   data.augment.rotate_deg = 5.4
@@ -46,31 +51,37 @@ def get_config() -> ml_collections.ConfigDict:
   data.synthetic.num_train = 0
   data.synthetic.num_val = 0
   data.synthetic.seed = 0
+  data.synthetic.frames_per_scene = 2  # keyframes along one ego path per scene
+  data.synthetic.max_slope_deg = 1.0
+  data.synthetic.jpeg_quality = 95
+  data.synthetic.workers = 8
 
   model = config.model = ml_collections.ConfigDict()
   model.dtype = 'bfloat16'  # compute dtype; params stay float32
   model.num_classes = 17
   enc = model.encoder = ml_collections.ConfigDict()
   enc.kind = 'vggt'  # 'vggt' | 'dinov2' (Table 5 ablation)
-  enc.img_size = 518
-  enc.patch_size = 14
-  enc.embed_dim = 1024
-  enc.depth = 24
-  enc.num_heads = 16
-  enc.mlp_ratio = 4.0
-  enc.num_register_tokens = 4
-  enc.aa_order = ('frame', 'global')
-  enc.aa_block_size = 1
-  enc.qk_norm = True
-  enc.rope_freq = 100.0
-  enc.init_values = 0.01
-  enc.dino_embed_dim = 1024
-  enc.dino_depth = 24
-  enc.dino_num_heads = 16
+  # VGGT-1B's aggregator (AggregatorConfig: the official constructor's arguments plus its DINOv2 ViT's).
+  agg = enc.aggregator = ml_collections.ConfigDict()
+  agg.img_size = 518
+  agg.patch_size = 14
+  agg.embed_dim = 1024
+  agg.depth = 24
+  agg.num_heads = 16
+  agg.mlp_ratio = 4.0
+  agg.num_register_tokens = 4
+  agg.aa_order = ('frame', 'global')
+  agg.aa_block_size = 1
+  agg.qk_norm = True
+  agg.rope_freq = 100.0
+  agg.init_values = 0.01
+  agg.dino_embed_dim = 1024
+  agg.dino_depth = 24
+  agg.dino_num_heads = 16
   enc.layers = (4, 11, 17, 23)  # aggregator outputs consumed by the neck
   enc.remat = False
   enc.frozen = True
-  enc.checkpoint = config_dict.placeholder(str)  # converted VGGT weights (weights_convert)
+  enc.checkpoint = config_dict.placeholder(str)  # VGGT weights: a converted DIR (weights_convert) or a torch file
   neck = model.neck = ml_collections.ConfigDict()
   neck.features = 256
   neck.out_channels = (256, 512, 1024, 1024)

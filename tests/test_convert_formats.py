@@ -15,7 +15,10 @@ from safetensors.numpy import load_file, save_file
 from vggt_occ_jax.models.vggt import dpt
 from vggt_occ_jax.models.vggt.config import AggregatorConfig
 from vggt_occ_jax.models.vggt.dinov2 import DinoEncoder, DinoViT
-from weights_convert import convert_checkpoint, core, load_aggregator, load_into, verify
+from vggt_occ_jax.models.vggt import params as core
+from vggt_occ_jax.models.vggt.params import (convert_checkpoint, load_aggregator, load_from_converted, load_from_torch,
+                                            load_weights)
+from weights_convert import verify
 
 FIXTURES = fixture_params(vggt_aggregator_dirs())
 
@@ -51,17 +54,15 @@ def test_orbax_round_trip(fixture, tmp_path):
   out = convert_checkpoint(fixture / "weights.safetensors", tmp_path / "conv", config=cfg)
   ref = load_aggregator(fixture / "weights.safetensors", cfg)
   _assert_same_params(load_aggregator(out), ref)  # config from DIR/config.json
-  vit = load_into(nnx.eval_shape(lambda: DinoViT(AggregatorConfig.from_json(cfg), rngs=nnx.Rngs(0))), out,
-                  prefix="aggregator.patch_embed.")
+  vit = load_from_converted(nnx.eval_shape(lambda: DinoViT(AggregatorConfig.from_json(cfg), rngs=nnx.Rngs(0))), out,
+                            "aggregator.patch_embed.")
   _assert_same_params(vit, ref.patch_embed)
-  for src, prefix in ((out, "aggregator."), (fixture / "weights.safetensors", "aggregator.")):
-    enc = load_into(nnx.eval_shape(lambda: DinoEncoder(AggregatorConfig.from_json(cfg), rngs=nnx.Rngs(0))), src,
-                    prefix=prefix)
+  for src in (out, fixture / "weights.safetensors"):  # load_weights: a converted DIR or a torch file
+    enc = load_weights(nnx.eval_shape(lambda: DinoEncoder(AggregatorConfig.from_json(cfg), rngs=nnx.Rngs(0))), src,
+                       "aggregator.patch_embed.")
     _assert_same_params(enc.patch_embed, ref.patch_embed)
   with pytest.raises(FileExistsError):
     convert_checkpoint(fixture / "weights.safetensors", out, config=cfg)
-  state = load_into(nnx.split(nnx.eval_shape(lambda: type(ref)(ref.cfg, rngs=nnx.Rngs(0)))), out)
-  np.testing.assert_array_equal(np.asarray(state["camera_token"][...]), np.asarray(ref.camera_token[...]))
 
 
 @pytest.mark.parametrize("fixture", FIXTURES)
@@ -104,6 +105,6 @@ def test_heads_convert_with_the_aggregator(dpt_dir, tmp_path):
   for name in names:
     kw = {k: v for k, v in heads[name].items() if k != "dim_in"}
     make = lambda: dpt.DPTHead(heads[name]["dim_in"], **kw, rngs=nnx.Rngs(0))
-    from_dir = load_into(nnx.eval_shape(make), out, prefix=name + ".")
-    from_file = load_into(nnx.eval_shape(make), dpt_dir / "weights.safetensors", prefix=name + ".")
+    from_dir = load_from_converted(nnx.eval_shape(make), out, name + ".")
+    from_file = load_from_torch(nnx.eval_shape(make), dpt_dir / "weights.safetensors", name + ".")
     _assert_same_params(from_dir, from_file)

@@ -9,7 +9,10 @@ from flax import nnx
 from safetensors.numpy import load_file
 
 from vggt_occ_jax.models.vggt.aggregator import Aggregator, AggregatorConfig
-from weights_convert import KeyMappingError, check_keys, core, keymap
+from vggt_occ_jax.models.vggt import keymap
+from vggt_occ_jax.models.vggt import params as core
+from vggt_occ_jax.models.vggt.keymap import KeyMappingError
+from vggt_occ_jax.models.vggt.params import check_keys
 
 FULL = fixtures_dir() / "vggt" / "full_vggt_keys.json"
 

@@ -4,18 +4,17 @@ A synthetic scene is rendered in flat class colours, so each pixel's colour name
 voxel centres and visible surface points are projected into the images before and after augmentation: they must
 land on the same content, and each negative control (a camera or label update left out) must visibly fail.
 """
-
-import ml_collections
 import numpy as np
 import pytest
 
+from vggt_occ_jax.config import AugmentConfig
 from vggt_occ_jax.data import augment, rig, synthetic
 
 HW = (112, 196)
 GRID = (48, 48, 8)
 PC_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
 PALETTE = np.round(synthetic.BASE_COLOUR * 255)
-AUG = ml_collections.ConfigDict(dict(flip=True, rotate_deg=5.4, resize_max=0.05))
+AUG = AugmentConfig(flip=True, rotate_deg=5.4, resize_max=0.05)
 
 
 def _classes(img):
@@ -120,7 +119,7 @@ def test_bev_augmentation_is_consistent(scene_sample, case):
 
 def test_zoom_is_consistent(scene_sample):
   sample, surface = scene_sample
-  images, ks, stale = [], [], []
+  images, ks = [], []
   for img, k in zip(sample['images'], sample['intrinsics']):
     zi, zk = augment.zoom_camera(img, k.astype(np.float64), 1.05, (0.05 * HW[1], 0.05 * HW[0]))
     images.append(zi)

@@ -1,6 +1,7 @@
 """Bad input: each defect raises an error naming the sample and the file, or (skip_bad_samples) is skipped,
 counted and logged. Never a silently wrong sample."""
 
+import dataclasses
 import logging
 import os
 import pickle
@@ -25,8 +26,7 @@ def broken(clean, tmp_path):
   """A fresh copy of the clean dataset (kind 'surroundocc': read as a real root) and its infos."""
   root = tmp_path / 'root'
   shutil.copytree(clean.root, root)
-  cfg = clean.copy_and_resolve_references()
-  cfg.root, cfg.kind = str(root), 'surroundocc'
+  cfg = dataclasses.replace(clean, root=str(root), kind='surroundocc')
   with open(pipeline.info_path(cfg, 'train'), 'rb') as f:
     data = pickle.load(f)
   return cfg, data
@@ -115,7 +115,7 @@ def test_bad_sample_raises_naming_sample_and_file(broken, case):
 def test_skip_bad_samples_counts_and_logs(broken, caplog):
   cfg, data = broken
   _image('garbage')(cfg, data)
-  cfg.skip_bad_samples, cfg.batch_size = True, 1
+  cfg = dataclasses.replace(cfg, skip_bad_samples=True, batch_size=1)
   loader = pipeline.make_loader(cfg, 'train', seed=0, shuffle=False, num_epochs=1, process_index=0,
                                 process_count=1)
   with caplog.at_level(logging.WARNING, logger=surroundocc.__name__):

@@ -8,11 +8,11 @@ and after every augmentation.
 import json
 
 import cv2
-import ml_collections
 import numpy as np
 import pytest
 
 from conftest import Found, find, fixture_params, fixtures_dir
+from vggt_occ_jax.config import AugmentConfig
 from vggt_occ_jax.data import augment, rig, surroundocc
 
 _FOUND = find('nuscenes_*/reference.npz')
@@ -137,7 +137,7 @@ def test_projection_after_zoom_and_random_augmentation(demo):
   _, ref, samples = demo
   sample = samples[(378, 672)]
   pts = ref['points'].astype(np.float64)
-  cfg = ml_collections.ConfigDict(dict(flip=True, rotate_deg=5.4, resize_max=0.05))
+  cfg = AugmentConfig(flip=True, rotate_deg=5.4, resize_max=0.05)
   for seed in range(3):
     # Replay random_augment's draws to know its parameters.
     rng = np.random.default_rng(seed)

@@ -1,5 +1,6 @@
 """Synthetic scenes: generation, determinism, the round trip through the real loader, class coverage."""
 
+import dataclasses
 import os
 import pickle
 
@@ -7,6 +8,7 @@ import numpy as np
 import pytest
 
 from configs import synthetic_tiny
+from vggt_occ_jax import config
 from vggt_occ_jax.data import pipeline, rig, surroundocc, synthetic
 from vggt_occ_jax.data.synthetic import __main__ as synthetic_cli
 
@@ -14,14 +16,15 @@ SPLITS = ('train', 'val')
 
 
 def tiny_cfg(root, num_train=4, num_val=2, **kw):
-  """The default config's data section, pointed at `root` with few samples."""
-  cfg = synthetic_tiny.get_config().data
-  cfg.root = str(root)
-  cfg.synthetic.num_train, cfg.synthetic.num_val = num_train, num_val
-  cfg.batch_size, cfg.num_workers = 2, 0
-  cfg.synthetic.workers = 1  # generation in-process: no spawn start-up in tests
-  cfg.update(kw)
-  return cfg
+  """The default config's (typed) data section, pointed at `root` with few samples."""
+  cfg = synthetic_tiny.get_config()
+  data = cfg.data
+  data.root = str(root)
+  data.synthetic.num_train, data.synthetic.num_val = num_train, num_val
+  data.batch_size, data.num_workers = 2, 0
+  data.synthetic.workers = 1  # generation in-process: no spawn start-up in tests
+  data.update(kw)
+  return config.parse(cfg).data
 
 
 @pytest.fixture(scope='module')
@@ -68,7 +71,7 @@ def test_round_trip_labels_and_projections(dataset):
   """Loader labels == the generator's voxelisation; generator surface points re-project onto their pixels."""
   cfg, _ = dataset
   src = pipeline.make_source(cfg, 'train')
-  frames = cfg.synthetic.get('frames_per_scene', 2)
+  frames = cfg.synthetic.frames_per_scene
   hw = tuple(cfg.image_size)
   k, cam2lidar = rig.rig(hw)
   agree, occupied = [], []
@@ -102,8 +105,7 @@ def test_round_trip_labels_and_projections(dataset):
 
 def test_temporal_previous_keyframe(dataset):
   cfg, _ = dataset
-  cfg = cfg.copy_and_resolve_references()
-  cfg.num_frames = 2
+  cfg = dataclasses.replace(cfg, num_frames=2)
   src = pipeline.make_source(cfg, 'train')
   first, second = src[0], src[1]  # frames 0 and 1 of scene 0
   np.testing.assert_array_equal(first['images'][6:], first['images'][:6])
@@ -142,12 +144,12 @@ def test_every_class_and_a_weak_per_voxel_prior():
 
 def test_ensure_dataset_generates_once(tmp_path):
   cfg = tiny_cfg(tmp_path, num_train=1, num_val=1)
-  cfg.synthetic.frames_per_scene = 1
+  cfg = dataclasses.replace(cfg, synthetic=dataclasses.replace(cfg.synthetic, frames_per_scene=1))
   paths = synthetic.ensure_dataset(cfg, progress=False)
   stamp = os.path.getmtime(paths['train'])
   assert synthetic.ensure_dataset(cfg, progress=False) == paths
   assert os.path.getmtime(paths['train']) == stamp
-  cfg.synthetic.seed += 1  # a different config regenerates
+  cfg = dataclasses.replace(cfg, synthetic=dataclasses.replace(cfg.synthetic, seed=cfg.synthetic.seed + 1))
   synthetic.ensure_dataset(cfg, progress=False)
   with open(paths['train'], 'rb') as f:
     assert pickle.load(f)['metadata']['config']['synthetic']['seed'] == cfg.synthetic.seed

@@ -1,13 +1,16 @@
 """Decoder building blocks: trilinear x2, patch split, fusion variants, conv-only decoder, dtypes."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 import pytest
 import torch
 from flax import nnx
 
+from configs import synthetic_tiny
+from vggt_occ_jax import config
 from vggt_occ_jax.models.occ import blocks
 from vggt_occ_jax.models.occ.decoder import OccDecoder, scale_grids
 from vggt_occ_jax.models.occ.fusion import VARIANTS, Fusion
@@ -42,7 +45,7 @@ def fusion_inputs():
 @pytest.mark.parametrize('variant', VARIANTS)
 def test_fusion_variants(variant, fusion_inputs):
   prev, curr = fusion_inputs
-  f = Fusion(variant, 8, 4, rngs=nnx.Rngs(0))
+  f = Fusion(variant, 8, 4, gate_hidden=64, rngs=nnx.Rngs(0))
   h, gate = f(prev, curr)
   assert h.shape == curr.shape and np.isfinite(np.asarray(h)).all()
   if variant == 'none':
@@ -59,10 +62,11 @@ def test_fusion_variants(variant, fusion_inputs):
     np.testing.assert_allclose(np.asarray(h), np.asarray(expect), atol=1e-5)
 
 
-def _conv_only_cfg(fusion='channel_dw'):
-  return ml_collections.ConfigDict(dict(
-      dims=(8, 4), blocks=(('conv',), ('conv',)), fusion=fusion, grid_size=(4, 4, 2),
-      pc_range=(-50, -50, -5, 50, 50, 3), conv_mlp_ratio=2.0))
+def _conv_only_cfg(fusion='channel_dw', mlp_chunk=None) -> config.HeadConfig:
+  """The tiny config's head with two conv-only scales on a 4x4x2 grid."""
+  head = config.parse(synthetic_tiny.get_config()).model.head
+  return dataclasses.replace(head, dims=(8, 4), blocks=(('conv',), ('conv',)), fusion=fusion, grid_size=(4, 4, 2),
+                             conv_mlp_ratio=2.0, mlp_chunk=mlp_chunk)
 
 
 def test_scale_grids():
@@ -72,7 +76,7 @@ def test_scale_grids():
 
 
 def test_conv_only_decoder_shapes_grads():
-  dec = OccDecoder(_conv_only_cfg('channel'), feat_dim=4, num_levels=1, rngs=nnx.Rngs(0))
+  dec = OccDecoder(_conv_only_cfg('channel'), feat_dim=4, num_levels=1, num_classes=17, rngs=nnx.Rngs(0))
   feats = [jnp.zeros((1, 6, 2, 3, 4))]
 
   def loss(m):
@@ -88,7 +92,8 @@ def test_conv_only_decoder_shapes_grads():
 
 
 def test_bf16_compute_fp32_params():
-  dec = OccDecoder(_conv_only_cfg('unet'), feat_dim=4, num_levels=1, dtype=jnp.bfloat16, rngs=nnx.Rngs(0))
+  dec = OccDecoder(_conv_only_cfg('unet'), feat_dim=4, num_levels=1, num_classes=17, dtype=jnp.bfloat16,
+                   rngs=nnx.Rngs(0))
   assert all(p.dtype == jnp.float32 for p in jax.tree.leaves(nnx.state(dec, nnx.Param)))
   out = nnx.jit(lambda m: m([jnp.zeros((1, 6, 2, 3, 4))], None))(dec)
   assert all(l.dtype == jnp.float32 and np.isfinite(np.asarray(l)).all() for l in out['logits'])
@@ -136,9 +141,7 @@ def test_chunked_decoder_equals_unchunked():
   feats = [jnp.zeros((1, 6, 2, 3, 4))]
 
   def run(chunk):
-    cfg = _conv_only_cfg('channel_dw')
-    cfg.mlp_chunk = chunk
-    dec = OccDecoder(cfg, feat_dim=4, num_levels=1, rngs=nnx.Rngs(0))
+    dec = OccDecoder(_conv_only_cfg('channel_dw', chunk), feat_dim=4, num_levels=1, num_classes=17, rngs=nnx.Rngs(0))
     loss = lambda m: sum(jnp.mean(jnp.sin(l)) for l in m(feats, None)['logits'])
     return nnx.jit(nnx.value_and_grad(loss))(dec)
 
@@ -165,8 +168,8 @@ def test_chunked_cross_block_equals_unchunked():
   x = jnp.asarray(rng.normal(size=(1, *grid, 8)), jnp.float32)
 
   def run(chunk, query_chunk):
-    pada = dict(num_heads=2, num_points=2, query_chunk=query_chunk)
-    block = blocks.CrossBlock(8, num_levels=1, pada_cfg=pada, ffn_ratio=2.0, chunk=chunk, rngs=nnx.Rngs(0))
+    pada = config.PadaConfig(num_heads=2, num_points=2, stage1=True, stage2=True, stage3=True, query_chunk=query_chunk)
+    block = blocks.CrossBlock(8, num_levels=1, pada=pada, ffn_ratio=2.0, chunk=chunk, rngs=nnx.Rngs(0))
     loss = lambda m, x: jnp.sum(jnp.sin(m(x, ref, feats, cam)))
     return nnx.jit(nnx.value_and_grad(loss, argnums=(0, 1)))(block, x)
 

@@ -20,6 +20,7 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from vggt_occ_jax import config  # noqa: E402
 from vggt_occ_jax.train import eval_job  # noqa: E402
 from configs import synthetic_tiny  # noqa: E402  pylint: disable=wrong-import-position
 
@@ -35,16 +36,16 @@ def tiny_config(tmp_path):
   d.batch_size = 2
   d.synthetic.num_train, d.synthetic.num_val = 2, 3
   d.synthetic.workers = 1
-  enc = cfg.model.encoder
-  enc.img_size, enc.embed_dim, enc.depth, enc.num_heads = 56, 16, 4, 2
-  enc.dino_embed_dim, enc.dino_depth, enc.dino_num_heads, enc.num_register_tokens = 16, 1, 2, 1
-  enc.layers = (0, 1, 2, 3)
+  agg = cfg.model.encoder.aggregator
+  agg.img_size, agg.embed_dim, agg.depth, agg.num_heads = 56, 16, 4, 2
+  agg.dino_embed_dim, agg.dino_depth, agg.dino_num_heads, agg.num_register_tokens = 16, 1, 2, 1
+  cfg.model.encoder.layers = (0, 1, 2, 3)
   cfg.model.neck.features = 8
   cfg.model.neck.out_channels = (8, 8, 8, 8)
   cfg.model.head.dims = (8, 8, 8)
   cfg.model.head.blocks = (('cross', 'conv'), ('conv',), ('conv',))
   cfg.model.head.pada.num_heads, cfg.model.head.pada.num_points = 2, 1
-  return cfg
+  return config.parse(cfg)
 
 
 @pytest.fixture(scope='module')

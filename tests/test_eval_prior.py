@@ -1,8 +1,11 @@
 """The per-voxel class prior against a hand count on a toy dataset."""
 
-import ml_collections
+import dataclasses
+
 import numpy as np
 
+from configs import synthetic_tiny
+from vggt_occ_jax import config
 from vggt_occ_jax.train import prior
 
 
@@ -36,9 +39,8 @@ def test_class_prior_is_cached_and_evaluated(tmp_path, monkeypatch):
     return iter(_toy_labels() if split == "train" else [np.array([[[[3, 5]], [[7, 7]]]], np.uint8)])
 
   monkeypatch.setattr(prior, "split_labels", fake_split_labels)
-  cfg = ml_collections.ConfigDict(dict(kind="synthetic", root=str(tmp_path), train_info="t.pkl",
-                                       grid_size=(2, 1, 2), pc_range=(0, 0, 0, 1, 1, 1),
-                                       synthetic=dict(num_train=3, seed=0)))
+  cfg = dataclasses.replace(config.parse(synthetic_tiny.get_config()).data, root=str(tmp_path), train_info="t.pkl",
+                            grid_size=(2, 1, 2), pc_range=(0.0, 0.0, 0.0, 1.0, 1.0, 1.0))
   first = prior.class_prior(cfg, progress=False)
   second = prior.class_prior(cfg, progress=False)
   assert calls == ["train"], "the second call must read the cache"

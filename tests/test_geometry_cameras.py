@@ -117,12 +117,10 @@ def test_real_rig_matches_surroundocc_lidar2img():
   assert bool(valid[0]) and not bool(valid[3])  # the back camera does not see it
 
 
-def test_voxels_roundtrip():
+def test_voxel_centres():
   grid, pc_range = (200, 200, 16), (-50, -50, -5, 50, 50, 3)
   centres = voxels.voxel_centers((4, 3, 2), pc_range)
   np.testing.assert_allclose(centres[0, 0, 0], [-50 + 12.5, -50 + 100 / 6, -5 + 2])
   idx = jnp.asarray([[0, 0, 0], [199, 57, 15], [100, 100, 6]])
   c = voxels.index_to_center(idx, grid, pc_range)
   np.testing.assert_allclose(c, [[-49.75, -49.75, -4.75], [49.75, -21.25, 2.75], [0.25, 0.25, -1.75]])
-  np.testing.assert_array_equal(voxels.center_to_index(c, grid, pc_range), idx)
-  assert voxels.center_to_index(jnp.asarray([[-50.01, 0.0, 3.0]]), grid, pc_range).tolist() == [[-1, 100, 16]]

@@ -7,25 +7,28 @@ import pytest
 from flax import nnx
 
 from configs import synthetic_tiny
+from vggt_occ_jax import config
 from vggt_occ_jax.models.occ.model import VGGTOcc, trainable_filter, unused_neck
 
 H, W = 28, 42  # 2 x 3 patches
 
 
-def _cfg(kind='vggt', frozen=True, dtype='float32'):
-  cfg = synthetic_tiny.get_config().model
+def _cfg(kind='vggt', frozen=True, dtype='float32') -> config.ModelConfig:
+  full = synthetic_tiny.get_config()
+  cfg = full.model
   cfg.dtype = dtype
   enc = cfg.encoder
   enc.kind, enc.frozen = kind, frozen
-  enc.img_size, enc.embed_dim, enc.depth, enc.num_heads = 42, 32, 1, 2
-  enc.dino_embed_dim, enc.dino_depth, enc.dino_num_heads = 32, 1, 2
+  agg = enc.aggregator
+  agg.img_size, agg.embed_dim, agg.depth, agg.num_heads = 42, 32, 1, 2
+  agg.dino_embed_dim, agg.dino_depth, agg.dino_num_heads = 32, 1, 2
   enc.layers = (0, 0, 0, 0)
   cfg.neck.features, cfg.neck.out_channels = 8, (8, 8, 16, 16)
   cfg.head.dims = (16, 16, 8)
   cfg.head.blocks = (('cross', 'conv'), ('cross',), ('conv',))  # every block kind, fewest blocks
   cfg.head.pada.num_points = 2
-  cfg.head.grid_size = (8, 8, 4)
-  return cfg
+  full.data.grid_size = (8, 8, 4)  # the head's grid_size refers to it
+  return config.parse(full).model
 
 
 def _inputs(t=1):

@@ -27,6 +27,7 @@ import pytest  # noqa: E402
 from flax import nnx  # noqa: E402
 
 from configs import synthetic_tiny  # noqa: E402
+from vggt_occ_jax import config  # noqa: E402
 from vggt_occ_jax.train import checkpoint as ckpt_lib  # noqa: E402
 from vggt_occ_jax.train import loop  # noqa: E402
 from vggt_occ_jax.train import mesh as mesh_lib  # noqa: E402
@@ -56,15 +57,16 @@ class ToyOcc(nnx.Module):
     return dict(logits=logits, gates=[]) if return_gates else dict(logits=logits)
 
 
-def toy_config(workdir: str, steps: int = 6, **train):
+def toy_config(workdir: str, steps: int = 6, *, batch: int = 4, fsdp: int = 1, **train) -> config.Config:
   cfg = synthetic_tiny.get_config()
   cfg.workdir = workdir
-  cfg.data.batch_size = 4
+  cfg.data.batch_size = batch
   cfg.data.grid_size = GRID
+  cfg.mesh.fsdp = fsdp
   cfg.train.update(dict(dict(steps=steps, lr=3e-3, warmup_steps=2, log_every=1, ckpt_every=3, eval_every=10**9,
                              tensorboard=False),
                         **train))
-  return cfg
+  return config.parse(cfg)
 
 
 def toy_records(seed: int = 0) -> list[dict]:
@@ -132,9 +134,8 @@ def worker(argv=None):
   if args.coordinator:
     jax.config.update('jax_cpu_collectives_implementation', 'gloo')
     jax.distributed.initialize(args.coordinator, args.num_processes, args.process_id)
-  cfg = toy_config(args.workdir, args.steps, ckpt_every=args.ckpt_every, accum_steps=args.accum)
-  cfg.mesh.fsdp = args.fsdp
-  cfg.data.batch_size = args.batch
+  cfg = toy_config(args.workdir, args.steps, batch=args.batch, fsdp=args.fsdp, ckpt_every=args.ckpt_every,
+                   accum_steps=args.accum)
 
   def kill(step, state):
     if step != args.kill_at:

@@ -10,7 +10,7 @@ from conftest import find, fixture_params, vggt_aggregator_dirs
 from flax import nnx
 
 from vggt_occ_jax.models.vggt.dinov2 import normalize_images
-from weights_convert import load_aggregator
+from vggt_occ_jax.models.vggt.params import load_aggregator
 
 # float32 port vs float32 torch; the reference's own float64-vs-float32 noise floor is 3.4e-6 and the
 # smallest real bug it lists (aggregator LN eps 1e-6) moves outputs by 1.75e-5.

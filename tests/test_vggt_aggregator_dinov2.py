@@ -9,7 +9,7 @@ from safetensors.numpy import load_file, save_file
 
 from vggt_occ_jax.models.vggt.config import AggregatorConfig
 from vggt_occ_jax.models.vggt.dinov2 import DinoViT
-from weights_convert import load_dino_encoder, load_into
+from vggt_occ_jax.models.vggt.params import load_dino_encoder, load_from_torch
 
 PREFIX = "aggregator.patch_embed."
 
@@ -32,8 +32,8 @@ def test_standalone_dino_checkpoint_loads_and_matches(fixture, tmp_path):
   np.testing.assert_allclose(np.asarray(last[:, :, psi:]).reshape(b * s, -1, last.shape[-1]),
                              dbg["dino_x_norm_patchtokens"], rtol=0, atol=2e-5)
   # the same weights through the VGGT checkpoint's prefix, into a bare DinoViT
-  vit = load_into(nnx.eval_shape(lambda: DinoViT(cfg, rngs=nnx.Rngs(0))), fixture / "weights.safetensors",
-                  prefix=PREFIX)
+  vit = load_from_torch(nnx.eval_shape(lambda: DinoViT(cfg, rngs=nnx.Rngs(0))), fixture / "weights.safetensors",
+                        PREFIX)
   np.testing.assert_array_equal(np.asarray(vit.blocks.attn.qkv.kernel[...]),
                                 np.asarray(enc.patch_embed.blocks.attn.qkv.kernel[...]))
 

@@ -9,7 +9,7 @@ from flax import nnx
 
 from vggt_occ_jax.models.vggt.aggregator import Aggregator, AggregatorConfig
 from vggt_occ_jax.models.vggt.pos_embed import interpolate_pos_embed
-from weights_convert import core
+from vggt_occ_jax.models.vggt import params as core
 
 MEAN = np.array([0.485, 0.456, 0.406]).reshape(1, 1, 3, 1, 1)
 STD = np.array([0.229, 0.224, 0.225]).reshape(1, 1, 3, 1, 1)

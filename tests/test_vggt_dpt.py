@@ -10,7 +10,7 @@ from flax import nnx
 
 from conftest import Found, fixture_params, vggt_fixture_dirs
 from vggt_occ_jax.models.vggt import dpt
-from weights_convert import load_into
+from vggt_occ_jax.models.vggt.params import load_from_torch
 
 
 _DPT_DIRS = vggt_fixture_dirs(lambda config: "heads" in config)
@@ -29,7 +29,7 @@ def _build(d, name, dtype=jnp.float32):
   """The head with the fixture's weights (built abstractly: eager random init would compile ~40 kernels)."""
   kw = dict(json.loads((d / "config.json").read_text())["heads"][name])
   head = nnx.eval_shape(lambda: dpt.DPTHead(kw.pop("dim_in"), **kw, dtype=dtype, rngs=nnx.Rngs(0)))
-  return load_into(head, d / "weights.safetensors", prefix=name + ".")
+  return load_from_torch(head, d / "weights.safetensors", name + ".")
 
 
 def _inputs(d):
@@ -111,7 +111,8 @@ def test_bf16_close_to_fp32(case):
 def test_full_vggt_dpt_keys_map_abstractly():
   """Every point/depth/track DPT key of VGGT-1B maps strictly at full size; param counts equal the reference."""
   from conftest import fixtures_dir
-  from weights_convert import core, dpt_keys, keymap
+  from vggt_occ_jax.models.vggt import dpt_keys, keymap
+  from vggt_occ_jax.models.vggt import params as core
 
   full = json.loads((fixtures_dir() / "vggt" / "full_vggt_keys.json").read_text())
   counts = {"point_head": 32_654_628, "depth_head": 32_654_562, "track_head.feature_extractor": 22_834_048}

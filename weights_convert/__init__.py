@@ -1,6 +1,3 @@
-"""PyTorch VGGT / DINOv2 checkpoints -> Flax NNX (strict key tables, orbax output, verify tool)."""
-
-from weights_convert.core import check_keys, convert_checkpoint, load_aggregator, load_dino_encoder, load_into
-from weights_convert.keymap import KeyMappingError
-
-__all__ = ["check_keys", "convert_checkpoint", "load_aggregator", "load_dino_encoder", "load_into", "KeyMappingError"]
+"""Command-line tools over `vggt_occ_jax.models.vggt.params`: `python -m weights_convert.convert` (PyTorch VGGT
+checkpoint -> converted orbax DIR) and `python -m weights_convert.verify` (a checkpoint against reference
+outputs). The library's loading functions live in `vggt_occ_jax.models.vggt.params`."""

@@ -3,33 +3,43 @@
 
 Runs the Flax aggregator on `images` [B,S,3,H,W] (torch layout, as the fixtures) and compares every
 `layer_XX` of the reference. Prints max abs / relative (to max |ref|) error per layer, then
-`max_abs_err=<value>`; exits 0 only when that is <= atol and patch_start_idx matches.
+`max_abs_err=<value>`; exits 0 only when that is <= atol and patch_start_idx matches, 1 when not, and 2 on
+unreadable input (one line on stderr naming the file).
 """
 
 import argparse
+import os
 import sys
+import zipfile
 
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from weights_convert import core
+from vggt_occ_jax import cli
+from vggt_occ_jax.errors import BadFileError
+from vggt_occ_jax.models.vggt import params
 
 
-def main(argv=None) -> int:
-  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  ap.add_argument("--checkpoint", required=True, help="converted DIR, .safetensors or .pt")
-  ap.add_argument("--config", default=None, help="config.json (default: the DIR's, or from shapes)")
-  ap.add_argument("--inputs", required=True)
-  ap.add_argument("--reference", required=True)
-  ap.add_argument("--atol", type=float, default=2e-5, help="default 2e-5: float32 port vs float32 torch")
-  ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
-  args = ap.parse_args(argv)
+def _npz(path: str, what: str):
+  """An .npz file, or a BadFileError naming it."""
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"{path}: no such {what} file")
+  try:
+    return np.load(path)
+  except (OSError, ValueError, zipfile.BadZipFile) as e:
+    raise BadFileError(f"{path}: not a readable .npz {what} file ({e})") from e
 
-  model = core.load_aggregator(args.checkpoint, args.config, dtype=jnp.dtype(args.dtype))
-  images = np.load(args.inputs)["images"].transpose(0, 1, 3, 4, 2)  # [B,S,3,H,W] -> [B,S,H,W,3]
-  ref = np.load(args.reference)
+
+def verify(args) -> int:
+  model = params.load_aggregator(args.checkpoint, args.config, dtype=jnp.dtype(args.dtype))
+  inputs, ref = _npz(args.inputs, "inputs"), _npz(args.reference, "reference")
+  if "images" not in inputs.files:
+    raise BadFileError(f"{args.inputs}: no 'images' array (has {inputs.files})")
+  images = inputs["images"].transpose(0, 1, 3, 4, 2)  # [B,S,3,H,W] -> [B,S,H,W,3]
   names = sorted(k for k in ref.files if k.startswith("layer_"))
+  if not names:
+    raise BadFileError(f"{args.reference}: no layer_XX arrays (has {ref.files})")
   layers = [int(n.split("_")[1]) for n in names]
   outs, patch_start_idx = nnx.jit(lambda m, x: m(x, layers))(model, jnp.asarray(images, jnp.float32))
   worst = 0.0
@@ -44,6 +54,19 @@ def main(argv=None) -> int:
     ok = False
   print(f"max_abs_err={worst:.6e}")
   return 0 if ok else 1
+
+
+def main(argv=None) -> int:
+  ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+  ap.add_argument("--checkpoint", required=True, help="converted DIR, .safetensors or .pt")
+  ap.add_argument("--config", default=None, help="config.json (default: the DIR's, or from shapes)")
+  ap.add_argument("--inputs", required=True)
+  ap.add_argument("--reference", required=True)
+  ap.add_argument("--atol", type=float, default=2e-5, help="default 2e-5: float32 port vs float32 torch")
+  ap.add_argument("--dtype", default="float32", choices=["float32", "bfloat16"])
+  cli.add_verbosity(ap)
+  args = ap.parse_args(argv)
+  return cli.run(lambda: verify(args), prog="weights_convert.verify", verbose=args.verbosity >= 1)
 
 
 if __name__ == "__main__":

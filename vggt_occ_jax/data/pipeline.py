@@ -34,8 +34,8 @@ def info_path(data_cfg, split) -> str:
 def make_source(data_cfg, split) -> surroundocc.SurroundOccSource:
   return surroundocc.SurroundOccSource(
     data_cfg.root, info_path(data_cfg, split), data_cfg.image_size, data_cfg.grid_size,
-    num_frames=data_cfg.num_frames, with_labels=data_cfg.get('with_labels', True),
-    occ_root=data_cfg.get('occ_root', None), skip_bad=data_cfg.skip_bad_samples)
+    num_frames=data_cfg.num_frames, with_labels=data_cfg.with_labels, occ_root=data_cfg.occ_root,
+    skip_bad=data_cfg.skip_bad_samples)
 
 
 class Augment(grain.transforms.RandomMap):
@@ -80,15 +80,15 @@ def make_loader(data_cfg, split: str, *, seed: int, shuffle: bool, num_epochs=No
   ops = []
   if data_cfg.skip_bad_samples:
     ops.append(DropSkipped())
-  if augment_data and data_cfg.get('augment', None) is not None:
+  if augment_data and data_cfg.augment is not None:
     ops.append(Augment(data_cfg.augment, data_cfg.pc_range))
   ops.append(grain.transforms.Batch(batch_size=per_batch, drop_remainder=drop_remainder))
   workers = data_cfg.num_workers if num_workers is None else num_workers
   if workers and not flags.FLAGS.is_parsed():  # grain's worker start reads absl flags (e.g. under pytest)
     flags.FLAGS.mark_as_parsed()
   # grain's default read-ahead (16 threads, 500 records) would hold GBs of decoded paper-size samples.
-  read = grain.ReadOptions(num_threads=data_cfg.get('read_threads', 4),
-                           prefetch_buffer_size=data_cfg.get('read_prefetch', 2 * per_batch))
+  prefetch = 2 * per_batch if data_cfg.read_prefetch is None else data_cfg.read_prefetch
+  read = grain.ReadOptions(num_threads=data_cfg.read_threads, prefetch_buffer_size=prefetch)
   return grain.DataLoader(data_source=source, sampler=sampler, operations=ops, worker_count=workers,
                           shard_options=shard, read_options=read)
 

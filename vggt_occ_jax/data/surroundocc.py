@@ -19,6 +19,7 @@ import cv2
 import numpy as np
 
 from vggt_occ_jax.data import rig
+from vggt_occ_jax.errors import BadFileError, UserError
 
 CAM_NAMES = rig.CAM_NAMES
 NUM_CLASSES = 17  # 0 free + 16 SurroundOcc classes
@@ -27,7 +28,7 @@ IGNORE = 255
 log = logging.getLogger(__name__)
 
 
-class SampleError(ValueError):
+class SampleError(UserError, ValueError):
   """A sample that cannot be read correctly; the message names the sample and the file."""
 
   def __init__(self, index, token, path, reason):
@@ -47,10 +48,15 @@ def resolve(root, path) -> str:
 
 def load_infos(path) -> list:
   """The info list of a SurroundOcc .pkl, sorted by timestamp as mmdet3d's NuScenesDataset does."""
-  with open(path, 'rb') as f:
-    data = pickle.load(f)
-  infos = data['infos'] if isinstance(data, dict) else data
-  return sorted(infos, key=lambda e: e['timestamp'])
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f'{path}: no such info .pkl file')
+  try:
+    with open(path, 'rb') as f:
+      data = pickle.load(f)
+    infos = data['infos'] if isinstance(data, dict) else data
+    return sorted(infos, key=lambda e: e['timestamp'])
+  except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, KeyError, TypeError) as e:
+    raise BadFileError(f'{path}: not a SurroundOcc info .pkl ({type(e).__name__}: {e})') from e
 
 
 def sparse_to_dense(sparse, grid_size) -> np.ndarray:

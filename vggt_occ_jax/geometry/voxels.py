@@ -22,15 +22,6 @@ def index_to_center(index: jax.Array, grid_size: Sequence[int], pc_range: Sequen
   return lo + (jnp.asarray(index, jnp.float32) + 0.5) * voxel_size(grid_size, pc_range)
 
 
-def center_to_index(points: jax.Array, grid_size: Sequence[int], pc_range: Sequence[float]) -> jax.Array:
-  """Metric points [..., 3] -> int32 indices [..., 3] = floor((p - min) / size) (the GT voxelisation rule).
-
-  Not clipped: points outside pc_range give indices outside [0, grid_size).
-  """
-  lo = jnp.asarray(pc_range[:3], jnp.float32)
-  return jnp.floor((points - lo) / voxel_size(grid_size, pc_range)).astype(jnp.int32)
-
-
 def voxel_centers(grid_size: Sequence[int], pc_range: Sequence[float]) -> jax.Array:
   """[X, Y, Z, 3] float32 centres of every voxel, indexed [i, j, k]."""
   idx = jnp.stack(jnp.meshgrid(*(jnp.arange(n) for n in grid_size), indexing="ij"), axis=-1)

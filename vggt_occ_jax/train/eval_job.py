@@ -6,15 +6,17 @@
 `restore_ema` gives the EMA model of a checkpoint as (graphdef, states) for any other use (pictures, predictions).
 """
 
+import dataclasses
 import json
 import os
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import numpy as np
 
+from vggt_occ_jax.config import Config
 from vggt_occ_jax.data import pipeline
+from vggt_occ_jax.errors import UserError
 from vggt_occ_jax.train import checkpoint as ckpt_lib
 from vggt_occ_jax.train import evaluate as eval_lib
 from vggt_occ_jax.train import loop
@@ -22,15 +24,11 @@ from vggt_occ_jax.train import mesh as mesh_lib
 from vggt_occ_jax.viz import report
 
 
-def eval_config(cfg, workdir: str | None = None, num_frames: int | None = None):
+def eval_config(cfg: Config, workdir: str | None = None, num_frames: int | None = None) -> Config:
   """The config for evaluation: workdir and T overridden, val-style batches (one micro-batch)."""
-  cfg = ml_collections.ConfigDict(cfg.to_dict())
-  if workdir:
-    cfg.workdir = workdir
-  if num_frames:
-    cfg.data.num_frames = int(num_frames)
-  cfg.data.batch_size = max(cfg.data.batch_size // cfg.train.accum_steps, 1)
-  return cfg
+  data = loop.micro_batch_data(cfg)
+  data = dataclasses.replace(data, num_frames=num_frames or data.num_frames)
+  return dataclasses.replace(cfg, workdir=workdir or cfg.workdir, data=data)
 
 
 def restore_ema(cfg, step: str = 'best', run=None):
@@ -38,17 +36,21 @@ def restore_ema(cfg, step: str = 'best', run=None):
 
   `run` (a `loop.setup(cfg, ...)` result) gives the abstract state and shardings; built when None.
   """
-  run = run or loop.setup(cfg, loop.occupancy_task())
+  directory = os.path.abspath(os.path.join(cfg.workdir, 'checkpoints'))
+  if not os.path.isdir(directory):
+    raise FileNotFoundError(f'{directory}: no checkpoints folder (is the workdir {cfg.workdir} a training run?)')
+  if step not in ('best', 'latest') and not str(step).isdigit():
+    raise UserError(f"checkpoint step {step!r}: expected an integer, 'latest' or 'best'")
   ckpt = ckpt_lib.Checkpointer(cfg.workdir, async_save=False)
   try:
+    steps = ckpt.manager.all_steps()
     if step == 'best':
       chosen = ckpt.best_step() if ckpt.best_step() is not None else ckpt.latest_step()
-    elif step == 'latest':
-      chosen = ckpt.latest_step()
     else:
-      chosen = int(step)
-    if chosen is None:
-      raise FileNotFoundError(f'no checkpoint under {ckpt.directory}')
+      chosen = ckpt.latest_step() if step == 'latest' else int(step)
+    if chosen is None or chosen not in steps:
+      raise FileNotFoundError(f'{directory}: no checkpoint {"" if chosen is None else chosen} (steps: {list(steps)})')
+    run = run or loop.setup(cfg, loop.occupancy_task())
     state, frozen = ckpt.restore(mesh_lib.abstract(run.state, run.state_shardings),
                                  mesh_lib.abstract(run.frozen, run.frozen_shardings), step=chosen)
   finally:
@@ -87,7 +89,7 @@ def run_eval(cfg, *, split: str = 'val', step: str = 'best', visualize: int = 0,
   graphdef, states, chosen, run = restore_ema(cfg, step, run)
   put = lambda b: mesh_lib.shard_batch(b, run.batch_sharding)
   loader = lambda: pipeline.make_loader(cfg.data, split, seed=0, shuffle=False, num_epochs=1)
-  T = int(cfg.data.num_frames)
+  T = cfg.data.num_frames
   metrics = eval_lib.evaluate((graphdef, states), loader(), num_batches=num_batches, put_batch=put,
                               progress=progress, desc=f'eval[{split}, T={T}]')
   name = f'{split}_T{T}_step{chosen}'

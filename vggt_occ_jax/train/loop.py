@@ -14,11 +14,11 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import ml_collections
-import numpy as np
 import tqdm
 from flax import nnx
 
+from vggt_occ_jax.config import Config, DataConfig
+from vggt_occ_jax.models.vggt import params
 from vggt_occ_jax.train import checkpoint as ckpt_lib
 from vggt_occ_jax.train import logging as log_lib
 from vggt_occ_jax.train import mesh as mesh_lib
@@ -36,33 +36,30 @@ class NonFiniteLossError(RuntimeError):
 @dataclasses.dataclass(frozen=True)
 class Task:
   """What the loop trains: model factory, trainable filter, objective and data."""
-  make_model: Callable[[ml_collections.ConfigDict, nnx.Rngs], nnx.Module]
-  trainable: Callable[[ml_collections.ConfigDict], Any]  # cfg -> nnx filter of the trainable params
-  objective: Callable[[ml_collections.ConfigDict], step_lib.Objective]  # cfg -> objective
-  train_data: Callable[[ml_collections.ConfigDict], Iterator]  # cfg -> endless checkpointable iterator
-  val_data: Callable[[ml_collections.ConfigDict], Iterable] | None = None  # cfg -> one pass over val
+  make_model: Callable[[Config, nnx.Rngs], nnx.Module]
+  trainable: Callable[[Config], Any]  # cfg -> nnx filter of the trainable params
+  objective: Callable[[Config], step_lib.Objective]  # cfg -> objective
+  train_data: Callable[[Config], Iterator]  # cfg -> endless checkpointable iterator
+  val_data: Callable[[Config], Iterable] | None = None  # cfg -> one pass over val
   keys: Sequence[str] = TRAIN_KEYS  # batch entries fed to the step
 
 
-def build_model(cfg: ml_collections.ConfigDict, rngs: nnx.Rngs) -> nnx.Module:
+def build_model(cfg: Config, rngs: nnx.Rngs) -> nnx.Module:
   """VGGTOcc from cfg.model; the encoder / neck start from converted weights when their checkpoints are set."""
   from vggt_occ_jax.models.occ.model import VGGTOcc  # pylint: disable=g-import-not-at-top
   model = VGGTOcc(cfg.model, rngs=rngs)
-  if cfg.model.encoder.checkpoint or cfg.model.neck.checkpoint:
-    import weights_convert  # pylint: disable=g-import-not-at-top
-    if cfg.model.encoder.checkpoint:
-      weights_convert.load_into(model.encoder, cfg.model.encoder.checkpoint, prefix='aggregator.')
-    if cfg.model.neck.checkpoint:
-      # strict=False: the neck stops at refinenet2; depth_head's refinenet1 / output convs are not used.
-      weights_convert.load_into(model.neck, cfg.model.neck.checkpoint, prefix='depth_head.', strict=False)
+  enc, neck = cfg.model.encoder, cfg.model.neck
+  if enc.checkpoint:  # the per-view DINOv2 encoder takes the aggregator's ViT
+    prefix = 'aggregator.' if enc.kind == 'vggt' else 'aggregator.patch_embed.'
+    params.load_weights(model.encoder, enc.checkpoint, prefix)
+  if neck.checkpoint:  # strict=False: the neck stops at refinenet2; depth_head's refinenet1 / output convs are unused
+    params.load_weights(model.neck, neck.checkpoint, 'depth_head.', strict=False)
   return model
 
 
-def _val_data_cfg(cfg: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
-  """Validation batches are one micro-batch (batch_size / accum_steps); the val loader never augments."""
-  data = ml_collections.ConfigDict(cfg.data.to_dict())
-  data.batch_size = max(cfg.data.batch_size // cfg.train.accum_steps, 1)
-  return data
+def micro_batch_data(cfg: Config) -> DataConfig:
+  """cfg.data with one micro-batch (batch_size / accum_steps) per batch: validation and evaluation batches."""
+  return dataclasses.replace(cfg.data, batch_size=max(cfg.data.batch_size // cfg.train.accum_steps, 1))
 
 
 def occupancy_task() -> Task:
@@ -74,7 +71,7 @@ def occupancy_task() -> Task:
     return iter(pipeline.make_loader(cfg.data, 'train', seed=cfg.seed, shuffle=True))
 
   def val_data(cfg):
-    return pipeline.make_loader(_val_data_cfg(cfg), 'val', seed=0, shuffle=False, num_epochs=1)
+    return pipeline.make_loader(micro_batch_data(cfg), 'val', seed=0, shuffle=False, num_epochs=1)
 
   return Task(make_model=build_model, trainable=lambda cfg: model_lib.trainable_filter(cfg.model),
               objective=lambda cfg: step_lib.occupancy_objective(cfg.train), train_data=train_data,
@@ -84,7 +81,7 @@ def occupancy_task() -> Task:
 @dataclasses.dataclass
 class Run:
   """Everything `train` sets up: the jitted step, shardings and the initial (or restored) state."""
-  cfg: ml_collections.ConfigDict
+  cfg: Config
   mesh: jax.sharding.Mesh
   graphdef: nnx.GraphDef
   state: state_lib.TrainState
@@ -95,11 +92,11 @@ class Run:
   train_step: Callable
 
 
-def compute_dtype(cfg: ml_collections.ConfigDict):
+def compute_dtype(cfg: Config):
   return jnp.dtype(cfg.model.dtype)
 
 
-def setup(cfg: ml_collections.ConfigDict, task: Task, *, mesh: jax.sharding.Mesh | None = None,
+def setup(cfg: Config, task: Task, *, mesh: jax.sharding.Mesh | None = None,
           abstract: bool = False) -> Run:
   """Builds the model on the host, splits it, places state and frozen params on the mesh, jits the step.
 
@@ -153,16 +150,16 @@ def validate(run: Run, task: Task, *, eval_step=None, progress: bool = True) -> 
                            num_batches=num_batches, eval_step=eval_step, put_batch=put, progress=progress)
 
 
-def train(cfg: ml_collections.ConfigDict, task: Task, *, resume: bool = False, progress: bool = True,
+def train(cfg: Config, task: Task, *, resume: bool = False, progress: bool = True,
           hooks: Sequence[Callable[[int, state_lib.TrainState], None]] = (),
           mesh: jax.sharding.Mesh | None = None) -> dict:
   """Trains cfg.train.steps optimizer steps (continuing from the latest checkpoint with resume=True).
 
   Returns dict(run, val (last validation metrics or None), steps_per_s)."""
   tcfg = cfg.train
+  data = task.train_data(cfg)  # first: a bad data path fails before the model is built
   run = setup(cfg, task, mesh=mesh)
   ckpt = ckpt_lib.Checkpointer(cfg.workdir, keep=tcfg.keep)
-  data = task.train_data(cfg)
   start = 0
   if ckpt.latest_step() is not None:
     if not resume:
@@ -172,7 +169,7 @@ def train(cfg: ml_collections.ConfigDict, task: Task, *, resume: bool = False, p
     run.frozen = frozen if frozen is not None else run.frozen
     start = int(run.state.step)
     print(f'[train] resumed from step {start} ({ckpt.directory})', flush=True)
-  logger = log_lib.MetricLogger(cfg.workdir, tensorboard=tcfg.get('tensorboard', True))
+  logger = log_lib.MetricLogger(cfg.workdir, tensorboard=tcfg.tensorboard)
   eval_step, val = None, None
   if task.val_data is not None:
     from vggt_occ_jax.train import evaluate as eval_lib  # pylint: disable=g-import-not-at-top

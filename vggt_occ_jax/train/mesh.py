@@ -8,9 +8,10 @@ big enough is split on its largest dim divisible by the fsdp size (rule by shape
 from collections.abc import Mapping
 
 import jax
-import ml_collections
 import numpy as np
 from jax.sharding import NamedSharding, PartitionSpec as P
+
+from vggt_occ_jax.config import MeshConfig
 
 AXES = ('data', 'fsdp')
 BATCH_AXES = ('data', 'fsdp')
@@ -18,11 +19,11 @@ BATCH_AXES = ('data', 'fsdp')
 FSDP_MIN_SIZE = 2**14
 
 
-def make_mesh(mesh_cfg: ml_collections.ConfigDict, devices=None) -> jax.sharding.Mesh:
+def make_mesh(mesh_cfg: MeshConfig, devices=None) -> jax.sharding.Mesh:
   """A (data, fsdp) mesh over all (or the given) devices; a size of -1 takes the remaining devices."""
   devices = jax.devices() if devices is None else list(devices)
   n = len(devices)
-  data, fsdp = int(mesh_cfg.data), int(mesh_cfg.fsdp)
+  data, fsdp = mesh_cfg.data, mesh_cfg.fsdp
   if data == -1 and fsdp == -1:
     raise ValueError('at most one of mesh.data and mesh.fsdp may be -1')
   if data == -1:

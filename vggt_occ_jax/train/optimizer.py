@@ -7,11 +7,12 @@ and the schedule counts optimizer steps.
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import optax
 
+from vggt_occ_jax.config import TrainConfig
 
-def lr_schedule(train_cfg: ml_collections.ConfigDict) -> optax.Schedule:
+
+def lr_schedule(train_cfg: TrainConfig) -> optax.Schedule:
   """0 -> lr linearly over warmup_steps, then cosine to end_lr at `steps`."""
   return optax.warmup_cosine_decay_schedule(
       init_value=0.0,
@@ -44,7 +45,7 @@ def clip_by_global_norm(max_norm: float) -> optax.GradientTransformationExtraArg
   return optax.GradientTransformationExtraArgs(lambda params: optax.EmptyState(), update)
 
 
-def make_optimizer(train_cfg: ml_collections.ConfigDict) -> optax.GradientTransformationExtraArgs:
+def make_optimizer(train_cfg: TrainConfig) -> optax.GradientTransformationExtraArgs:
   """clip_by_global_norm(clip_norm) -> AdamW(schedule, weight_decay) on every trainable param (torch default).
 
   ``update`` accepts ``grad_norm=`` (the gradients' global norm, if already known) for the clip.

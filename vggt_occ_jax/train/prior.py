@@ -10,11 +10,11 @@ import json
 import os
 from typing import Iterable
 
-import ml_collections
 import numpy as np
 import tqdm
 
 from vggt_occ_jax import metrics as metrics_lib
+from vggt_occ_jax.config import DataConfig, to_dict
 
 NUM_CLASSES = 17
 IGNORE = 255
@@ -51,7 +51,7 @@ def prior_from_counts(counts: np.ndarray) -> np.ndarray:
   return np.argmax(counts, axis=-1).astype(np.uint8)
 
 
-def split_labels(data_cfg: ml_collections.ConfigDict, split: str, *, progress: bool = True, desc: str = ""):
+def split_labels(data_cfg: DataConfig, split: str, *, progress: bool = True, desc: str = ""):
   """Yields the unaugmented occ batches [B,X,Y,Z] of one split, each sample once, in dataset order."""
   from vggt_occ_jax.data import pipeline  # local: the data stack is heavy and only needed here
   loader = pipeline.make_loader(data_cfg, split, seed=0, shuffle=False, num_epochs=1, augment_data=False,
@@ -60,7 +60,7 @@ def split_labels(data_cfg: ml_collections.ConfigDict, split: str, *, progress: b
     yield np.asarray(batch["occ"])
 
 
-def _cache_path(data_cfg: ml_collections.ConfigDict) -> str:
+def _cache_path(data_cfg: DataConfig) -> str:
   """The prior's cache file inside the data root, keyed by everything that changes the train labels (the
   train info file's size and mtime included, so a regenerated dataset gets a new prior)."""
   from vggt_occ_jax.data import pipeline  # local: see split_labels
@@ -68,13 +68,13 @@ def _cache_path(data_cfg: ml_collections.ConfigDict) -> str:
   stat = os.stat(info) if os.path.exists(info) else None
   key = json.dumps(dict(info=info, stat=stat and [stat.st_size, stat.st_mtime_ns], grid=list(data_cfg.grid_size),
                         pc_range=[float(v) for v in data_cfg.pc_range],
-                        synthetic=data_cfg.synthetic.to_dict() if data_cfg.kind == "synthetic" else None),
+                        synthetic=to_dict(data_cfg.synthetic) if data_cfg.kind == "synthetic" else None),
                    sort_keys=True, default=str)
   digest = hashlib.sha1(key.encode()).hexdigest()[:12]
   return os.path.join(data_cfg.root, f"class_prior_{digest}.npz")
 
 
-def class_prior(data_cfg: ml_collections.ConfigDict, *, progress: bool = True) -> np.ndarray:
+def class_prior(data_cfg: DataConfig, *, progress: bool = True) -> np.ndarray:
   """The per-voxel prior [X,Y,Z] uint8 of the train split, computed once and cached in data_cfg.root."""
   path = _cache_path(data_cfg)
   if os.path.exists(path):
@@ -91,7 +91,7 @@ def class_prior(data_cfg: ml_collections.ConfigDict, *, progress: bool = True) -
   return prior
 
 
-def prior_metrics(data_cfg: ml_collections.ConfigDict, split: str = "val", *, progress: bool = True) -> dict:
+def prior_metrics(data_cfg: DataConfig, split: str = "val", *, progress: bool = True) -> dict:
   """Metrics (metrics.OccMetrics.compute() dict) of the train-split prior evaluated on `split`."""
   prior = class_prior(data_cfg, progress=progress)
   metrics = metrics_lib.OccMetrics()

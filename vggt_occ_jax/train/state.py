@@ -14,7 +14,6 @@ from typing import Any
 import flax
 import jax
 import jax.numpy as jnp
-import optax
 from flax import nnx
 
 
@@ -61,8 +60,3 @@ def ema_decay_at(step: jax.Array, decay: float, warmup: bool) -> jax.Array:
 def ema_update(ema, params, decay: jax.Array):
   """ema <- decay * ema + (1 - decay) * params (in float32)."""
   return jax.tree.map(lambda e, p: (decay * e + (1.0 - decay) * p).astype(e.dtype), ema, params)
-
-
-def merge_model(graphdef, state: TrainState, frozen, *, use_ema: bool = True) -> nnx.Module:
-  """The NNX model with the EMA (default, as evaluation uses) or the raw params."""
-  return nnx.merge(graphdef, state.ema if use_ema else state.params, frozen, state.rest)

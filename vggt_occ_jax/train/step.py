@@ -11,10 +11,10 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import ml_collections
 import optax
 from flax import nnx
 
+from vggt_occ_jax.config import TrainConfig
 from vggt_occ_jax.train import state as state_lib
 from vggt_occ_jax.train.optimizer import global_norm, lr_schedule
 
@@ -22,7 +22,7 @@ from vggt_occ_jax.train.optimizer import global_norm, lr_schedule
 Objective = Callable[[nnx.Module, dict[str, jax.Array], jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
 
 
-def occupancy_objective(train_cfg: ml_collections.ConfigDict) -> Objective:
+def occupancy_objective(train_cfg: TrainConfig) -> Objective:
   """VGGTOcc forward on uint8 images [B,S,H,W,3] (/255 here) + the multi-scale occupancy loss.
 
   ``train.lovasz_groups`` > 1 averages one Lovasz loss per group of consecutive samples (as DDP's per-GPU loss),
@@ -36,8 +36,8 @@ def occupancy_objective(train_cfg: ml_collections.ConfigDict) -> Objective:
     out = model(images, batch['intrinsics'], batch['lidar2cam'])
     logits = [x.astype(jnp.float32) for x in out['logits']]
     return losses.occupancy_loss(
-        logits, batch['occ'], scale_weights=tuple(train_cfg.scale_weights),
-        label_smoothing=train_cfg.label_smoothing, lovasz_groups=int(train_cfg.get('lovasz_groups', 1)))
+        logits, batch['occ'], scale_weights=train_cfg.scale_weights, label_smoothing=train_cfg.label_smoothing,
+        lovasz_groups=train_cfg.lovasz_groups)
 
   return objective
 
@@ -58,7 +58,7 @@ def _micro_batches(batch: dict[str, jax.Array], accum: int) -> dict[str, jax.Arr
 
 
 def make_train_step(graphdef: nnx.GraphDef, objective: Objective, tx: optax.GradientTransformation,
-                    train_cfg: ml_collections.ConfigDict):
+                    train_cfg: TrainConfig):
   """-> step(state, frozen, batch) -> (state, metrics); metrics are replicated float32/int32 scalars."""
   accum = int(train_cfg.accum_steps)
   schedule = lr_schedule(train_cfg)

@@ -2,17 +2,20 @@
 
   python -m vggt_occ_jax.viz.sample --root data/synthetic_tiny --index 0 --out sample.png
   python -m vggt_occ_jax.viz.sample --config configs/synthetic_tiny.py --split val --index 3 --out x.png
-  python -m vggt_occ_jax.viz.sample --config configs/surroundocc_nuscenes.py --root ../shared/fixtures/nuscenes_demo \
+  python -m vggt_occ_jax.viz.sample --config configs/surroundocc_nuscenes.py --root FIXTURES/nuscenes_demo \
       --split val --no-labels --augment --out demo.png
 """
 
 import argparse
-import importlib.util
+import dataclasses
+import sys
 
 import cv2
 import numpy as np
 
-from vggt_occ_jax.data import pipeline, surroundocc
+import configs
+from vggt_occ_jax import cli, config
+from vggt_occ_jax.data import augment, pipeline, surroundocc
 from vggt_occ_jax.viz import report
 
 
@@ -29,16 +32,8 @@ def sample_picture(sample, width=900) -> np.ndarray:
   return np.concatenate(out[:-1], 0)
 
 
-def _data_cfg(config_path):
-  spec = importlib.util.spec_from_file_location('config', config_path)
-  mod = importlib.util.module_from_spec(spec)
-  spec.loader.exec_module(mod)
-  return mod.get_config().data
-
-
-def main(argv=None):
+def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-  import configs  # pylint: disable=import-outside-toplevel
   parser.add_argument('--config', default=configs.DEFAULT, help='sizes (image, grid) come from here')
   parser.add_argument('--root', default=None, help='data root (default: the config\'s data.root)')
   parser.add_argument('--split', default='train', choices=('train', 'val'))
@@ -46,19 +41,21 @@ def main(argv=None):
   parser.add_argument('--augment', action='store_true', help='show the training augmentation (seed 0)')
   parser.add_argument('--no-labels', action='store_true', help='images only (e.g. a root without GT)')
   parser.add_argument('--out', default='sample.png')
+  cli.add_verbosity(parser)
   args = parser.parse_args(argv)
-  cfg = _data_cfg(args.config)
-  if args.root:
-    cfg.root = args.root
-  cfg.with_labels = not args.no_labels
-  source = pipeline.make_source(cfg, args.split)
-  sample = source.load(args.index)
-  if args.augment:
-    from vggt_occ_jax.data import augment  # pylint: disable=g-import-not-at-top
-    sample = augment.random_augment(sample, np.random.default_rng(0), cfg.augment, cfg.pc_range)
-  cv2.imwrite(args.out, cv2.cvtColor(sample_picture(sample), cv2.COLOR_RGB2BGR))
-  print(f'{args.out}: sample {args.index} of {source!r}, cameras {list(surroundocc.CAM_NAMES)}')
+
+  def picture():
+    cfg = config.parse(config.load_file(args.config)).data
+    cfg = dataclasses.replace(cfg, root=args.root or cfg.root, with_labels=not args.no_labels)
+    source = pipeline.make_source(cfg, args.split)
+    sample = source.load(args.index)
+    if args.augment:
+      sample = augment.random_augment(sample, np.random.default_rng(0), cfg.augment, cfg.pc_range)
+    cv2.imwrite(args.out, cv2.cvtColor(sample_picture(sample), cv2.COLOR_RGB2BGR))
+    print(f'{args.out}: sample {args.index} of {source!r}, cameras {list(surroundocc.CAM_NAMES)}')
+
+  return cli.run(picture, prog='vggt_occ_jax.viz.sample', verbose=args.verbosity >= 1)
 
 
 if __name__ == '__main__':
-  main()
+  sys.exit(main())

@@ -92,9 +92,8 @@ def plain_config(data_cfg) -> dict:
   return dict(image_size=tuple(data_cfg.image_size), grid_size=tuple(data_cfg.grid_size),
               pc_range=tuple(float(v) for v in data_cfg.pc_range),
               synthetic=dict(num_train=int(syn.num_train), num_val=int(syn.num_val), seed=int(syn.seed),
-                             frames_per_scene=int(syn.get('frames_per_scene', 2)),
-                             max_slope_deg=float(syn.get('max_slope_deg', 1.0)),
-                             jpeg_quality=int(syn.get('jpeg_quality', 95))))
+                             frames_per_scene=syn.frames_per_scene, max_slope_deg=syn.max_slope_deg,
+                             jpeg_quality=syn.jpeg_quality))
 
 
 def _info_files(data_cfg, root):
@@ -114,7 +113,7 @@ def generate_dataset(data_cfg, root, progress=True, workers=None) -> dict:
   jobs = []
   for split, n in (('train', syn['num_train']), ('val', syn['num_val'])):
     jobs += [(cfg, split, i, root) for i in range(-(-n // frames))]
-  workers = workers or min(os.cpu_count() or 1, data_cfg.synthetic.get('workers', 8))
+  workers = workers or min(os.cpu_count() or 1, data_cfg.synthetic.workers)
   bar = tqdm.tqdm(total=len(jobs), desc=f'synthetic scenes -> {root}', unit='scene', disable=not progress)
   results = {}
   if workers > 1 and len(jobs) > 1:

@@ -12,6 +12,7 @@
   mode='trilinear', scale_factor=2, align_corners=False)``), as two fixed taps per axis (0.75 / 0.25).
 """
 
+import dataclasses
 from collections.abc import Sequence
 
 import jax
@@ -19,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from vggt_occ_jax.config import PadaConfig
 from vggt_occ_jax.models import linear as linear_lib
 from vggt_occ_jax.models.occ.pada import PADA
 
@@ -125,8 +127,7 @@ def map_slabs(fn, x: jax.Array, chunk: int | None) -> jax.Array:
 class ConvBlock3d(nnx.Module):
   """x + W2 GELU(W1 LN(DWConv3d(x))) on [B,X,Y,Z,C]; the per-voxel LN-MLP runs in slabs of ``chunk`` voxels."""
 
-  def __init__(self, dim: int, *, mlp_ratio: float = 4.0, chunk: int | None = None, dtype=jnp.float32,
-               rngs: nnx.Rngs):
+  def __init__(self, dim: int, *, mlp_ratio: float, chunk: int | None = None, dtype=jnp.float32, rngs: nnx.Rngs):
     hidden = int(dim * mlp_ratio)
     self.chunk = chunk
     self.dw = dwconv3d(dim, dtype=dtype, rngs=rngs)
@@ -142,7 +143,7 @@ class ConvBlock3d(nnx.Module):
 class FFN(nnx.Module):
   """x + W2 GELU(W1 x) on [..., C]."""
 
-  def __init__(self, dim: int, *, ratio: float = 4.0, dtype=jnp.float32, rngs: nnx.Rngs):
+  def __init__(self, dim: int, *, ratio: float, dtype=jnp.float32, rngs: nnx.Rngs):
     self.fc1 = linear_lib.Linear(dim, int(dim * ratio), dtype=dtype, rngs=rngs)
     self.fc2 = linear_lib.Linear(int(dim * ratio), dim, dtype=dtype, rngs=rngs)
 
@@ -157,11 +158,10 @@ class CrossBlock(nnx.Module):
   camera with batch dims [B,N]) -> [B,X,Y,Z,C]``.
   """
 
-  def __init__(self, dim: int, *, num_levels: int, pada_cfg, ffn_ratio: float = 4.0, chunk: int | None = None,
+  def __init__(self, dim: int, *, num_levels: int, pada: PadaConfig, ffn_ratio: float, chunk: int | None,
                dtype=jnp.float32, rngs: nnx.Rngs):
-    kw = pada_cfg.to_dict() if hasattr(pada_cfg, 'to_dict') else dict(pada_cfg)
     self.chunk = chunk
-    self.attn = PADA(dim, num_levels=num_levels, dtype=dtype, rngs=rngs, **kw)
+    self.attn = PADA(dim, num_levels=num_levels, dtype=dtype, rngs=rngs, **dataclasses.asdict(pada))
     self.norm1 = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
     self.ffn = FFN(dim, ratio=ffn_ratio, dtype=dtype, rngs=rngs)
     self.norm2 = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)

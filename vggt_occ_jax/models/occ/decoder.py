@@ -5,9 +5,9 @@ embedding; scale s > 0 starts from ``PatchSplit(h_{s-1})``, runs its blocks ('cr
 ConvNeXt 3D block) and is fused with h_{s-1} (``fusion.Fusion``); every scale predicts 17 classes through
 LayerNorm + Linear. Only scales with a 'cross' block read the image features.
 
-Config (``model.head``): dims, blocks, pada (num_heads, num_points, stage1..3), fusion, grid_size (finest,
-X Y Z), pc_range, and optional conv_mlp_ratio (4), ffn_ratio (4), gate_hidden (64), remat (False), mlp_chunk
-(None; voxels per ``blocks.map_slabs`` slab of the per-voxel parts: block MLPs, PatchSplit, fusion norm, heads).
+Configured by a ``config.HeadConfig`` (``model.head``): dims, blocks, pada, fusion, grid_size (finest, X Y Z),
+pc_range, conv_mlp_ratio, ffn_ratio, gate_hidden, remat, mlp_chunk (voxels per ``blocks.map_slabs`` slab of the
+per-voxel parts: block MLPs, PatchSplit, fusion norm, heads).
 """
 
 from collections.abc import Sequence
@@ -16,14 +16,11 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from vggt_occ_jax.config import HeadConfig
 from vggt_occ_jax.geometry.voxels import voxel_centers
 from vggt_occ_jax.models import linear as linear_lib
 from vggt_occ_jax.models.occ.blocks import ConvBlock3d, CrossBlock, PatchSplit, map_slabs
 from vggt_occ_jax.models.occ.fusion import Fusion
-
-PAPER_GRID = (200, 200, 16)
-PAPER_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
-
 
 def scale_grids(grid_size: Sequence[int], num_scales: int) -> list[tuple[int, int, int]]:
   """Finest grid -> per-scale grids, coarse to fine (each halves the previous)."""
@@ -51,38 +48,32 @@ class OccDecoder(nnx.Module):
   (empty for 'none' / 'add' / 'unet').
   """
 
-  def __init__(self, head_cfg, *, feat_dim: int, num_levels: int, num_classes: int = 17, dtype=jnp.float32,
+  def __init__(self, head: HeadConfig, *, feat_dim: int, num_levels: int, num_classes: int, dtype=jnp.float32,
                rngs: nnx.Rngs):
-    dims, blocks = tuple(head_cfg.dims), tuple(tuple(b) for b in head_cfg.blocks)
-    if len(dims) != len(blocks):
-      raise ValueError(f'{len(dims)} dims but {len(blocks)} block lists')
-    self.grids = scale_grids(head_cfg.get('grid_size', PAPER_GRID), len(dims))
-    self.pc_range = tuple(float(v) for v in head_cfg.get('pc_range', PAPER_RANGE))
-    self.remat = bool(head_cfg.get('remat', False))
-    self.chunk = chunk = head_cfg.get('mlp_chunk', None)
+    dims, blocks = head.dims, head.blocks
+    self.grids = scale_grids(head.grid_size, len(dims))
+    self.pc_range = head.pc_range
+    self.remat = head.remat
+    self.chunk = chunk = head.mlp_chunk
     self.dtype = dtype
     self.kinds = blocks
-    pada_cfg = head_cfg.get('pada', {})
     self.embed = nnx.Param(0.02 * jax.random.normal(rngs.params(), (*self.grids[0], dims[0]), jnp.float32))
     scales, splits, fusions, feat_proj, heads = [], [], [], [], []
     for s, (dim, kinds) in enumerate(zip(dims, blocks)):
       layers = []
       for kind in kinds:
         if kind == 'cross':
-          layers.append(CrossBlock(dim, num_levels=num_levels, pada_cfg=pada_cfg,
-                                   ffn_ratio=head_cfg.get('ffn_ratio', 4.0), chunk=chunk, dtype=dtype, rngs=rngs))
-        elif kind == 'conv':
-          layers.append(ConvBlock3d(dim, mlp_ratio=head_cfg.get('conv_mlp_ratio', 4.0), chunk=chunk, dtype=dtype,
-                                    rngs=rngs))
-        else:
-          raise ValueError(f'unknown block {kind!r}')
+          layers.append(CrossBlock(dim, num_levels=num_levels, pada=head.pada, ffn_ratio=head.ffn_ratio, chunk=chunk,
+                                   dtype=dtype, rngs=rngs))
+        else:  # 'conv' (config.HeadConfig checks the kinds)
+          layers.append(ConvBlock3d(dim, mlp_ratio=head.conv_mlp_ratio, chunk=chunk, dtype=dtype, rngs=rngs))
       scales.append(nnx.List(layers))
       needs_proj = 'cross' in kinds and feat_dim != dim
       feat_proj.append(linear_lib.Linear(feat_dim, dim, dtype=dtype, rngs=rngs) if needs_proj else None)
       if s:
         splits.append(PatchSplit(dims[s - 1], dim, chunk=chunk, dtype=dtype, rngs=rngs))
-        fusions.append(Fusion(head_cfg.get('fusion', 'channel_dw'), dims[s - 1], dim,
-                              gate_hidden=head_cfg.get('gate_hidden', 64), chunk=chunk, dtype=dtype, rngs=rngs))
+        fusions.append(Fusion(head.fusion, dims[s - 1], dim, gate_hidden=head.gate_hidden, chunk=chunk, dtype=dtype,
+                              rngs=rngs))
       heads.append(Head(dim, num_classes, dtype=dtype, rngs=rngs))
     self.scales, self.splits, self.fusions = nnx.List(scales), nnx.List(splits), nnx.List(fusions)
     self.feat_proj, self.heads = nnx.List(feat_proj), nnx.List(heads)

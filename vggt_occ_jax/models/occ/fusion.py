@@ -24,8 +24,8 @@ VARIANTS = ('none', 'add', 'scalar', 'channel', 'channel_dw', 'unet')
 
 class Fusion(nnx.Module):
 
-  def __init__(self, variant: str, coarse_dim: int, fine_dim: int, *, gate_hidden: int = 64,
-               chunk: int | None = None, dtype=jnp.float32, rngs: nnx.Rngs):
+  def __init__(self, variant: str, coarse_dim: int, fine_dim: int, *, gate_hidden: int, chunk: int | None = None,
+               dtype=jnp.float32, rngs: nnx.Rngs):
     if variant not in VARIANTS:
       raise ValueError(f'fusion {variant!r} not in {VARIANTS}')
     self.variant, self.chunk = variant, chunk

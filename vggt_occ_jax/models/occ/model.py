@@ -1,32 +1,25 @@
 """VGGT-Occ: frozen VGGT encoder -> DPT neck pyramid -> density-aware decoder with PA-DA.
 
-``VGGTOcc(model_cfg, rngs=...)(images [B,S,H,W,3] in [0,1], intrinsics [B,S,3,3], lidar2cam [B,S,4,4])``
+``VGGTOcc(model: config.ModelConfig, rngs=...)(images [B,S,H,W,3] in [0,1], intrinsics [B,S,3,3], lidar2cam [B,S,4,4])``
 -> dict(logits=[per scale [B,X_s,Y_s,Z_s,17] float32, coarse to fine], gates=[...] with return_gates).
-S = T * num_cameras (6); the encoder sees all T time steps jointly (VGGT's cross-frame attention), but
+S = T * num_cameras; the encoder sees all T time steps jointly (VGGT's cross-frame attention), but
 only the current time's cameras (the first ``num_cameras`` frames) go through the neck and are sampled.
-With ``model_cfg.encoder.kind == 'dinov2'`` a per-view DINOv2 encoder replaces the aggregator (Table 5).
-``model_cfg.dtype == 'bfloat16'``: bf16 compute, float32 parameters; logits always float32.
+With ``model.encoder.kind == 'dinov2'`` a per-view DINOv2 encoder replaces the aggregator (Table 5).
+``model.dtype == 'bfloat16'``: bf16 compute, float32 parameters; logits always float32.
 """
-
-import dataclasses
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from vggt_occ_jax.config import ModelConfig
 from vggt_occ_jax.geometry.cameras import PinholeCamera
 from vggt_occ_jax.models.occ.decoder import OccDecoder
-from vggt_occ_jax.models.vggt.config import AggregatorConfig
+from vggt_occ_jax.models.vggt.aggregator import Aggregator
+from vggt_occ_jax.models.vggt.dinov2 import DinoEncoder
 from vggt_occ_jax.models.vggt.dpt import DPTHead
 
 DTYPES = dict(float32=jnp.float32, bfloat16=jnp.bfloat16)
-
-
-def aggregator_config(enc_cfg) -> AggregatorConfig:
-  """The AggregatorConfig fields of ``model.encoder`` (other keys: kind, layers, remat, frozen, checkpoint)."""
-  names = {f.name for f in dataclasses.fields(AggregatorConfig)}
-  kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in enc_cfg.items() if k in names}
-  return AggregatorConfig(**kw)
 
 
 # Parts of the DPT neck that DPTHead.pyramid never reads (it stops at refinenet2; layer 0's projection feeds only
@@ -45,36 +38,30 @@ def unused_neck(path, value) -> bool:
   return any(neck_part(part)(path, value) for part in NECK_UNUSED)
 
 
-def trainable_filter(model_cfg):
+def trainable_filter(model: ModelConfig):
   """nnx filter of the trained parameters: every Param but the unused neck parts (no gradient, no optimizer
   state, no weight decay) and, when it is frozen, the encoder."""
   trained = nnx.All(nnx.Param, nnx.Not(unused_neck))
-  if model_cfg.encoder.get('frozen', True):
+  if model.encoder.frozen:
     return nnx.All(trained, nnx.Not(nnx.PathContains('encoder')))
   return trained
 
 
 class VGGTOcc(nnx.Module):
 
-  def __init__(self, model_cfg, *, rngs: nnx.Rngs):
-    dtype = DTYPES[model_cfg.get('dtype', 'float32')]
-    enc = model_cfg.encoder
-    agg = aggregator_config(enc)
-    kind = enc.get('kind', 'vggt')
-    if kind == 'vggt':
-      from vggt_occ_jax.models.vggt.aggregator import Aggregator as encoder_cls
-      dim_in = 2 * agg.embed_dim
-    elif kind == 'dinov2':
-      from vggt_occ_jax.models.vggt.dinov2 import DinoEncoder as encoder_cls
-      dim_in = agg.dino_embed_dim
-    else:
-      raise ValueError(f'encoder.kind {kind!r} not in (vggt, dinov2)')
-    self.encoder = encoder_cls(agg, dtype=dtype, remat=enc.get('remat', False), rngs=rngs)
-    self.layers = tuple(enc.layers)
-    self.frozen = bool(enc.get('frozen', True))
-    self.num_cameras = int(model_cfg.get('num_cameras', 6))
-    self.neck = build_neck(model_cfg, dim_in, dtype=dtype, rngs=rngs)
-    self.decoder = build_decoder(model_cfg, dtype=dtype, rngs=rngs)
+  def __init__(self, model: ModelConfig, *, rngs: nnx.Rngs):
+    dtype = DTYPES[model.dtype]
+    enc, agg = model.encoder, model.encoder.aggregator
+    if enc.kind == 'vggt':  # frame + global tokens concatenated
+      encoder_cls, dim_in = Aggregator, 2 * agg.embed_dim
+    else:  # 'dinov2' (config.EncoderConfig checks the kind)
+      encoder_cls, dim_in = DinoEncoder, agg.dino_embed_dim
+    self.encoder = encoder_cls(agg, dtype=dtype, remat=enc.remat, rngs=rngs)
+    self.layers = enc.layers
+    self.frozen = enc.frozen
+    self.num_cameras = model.num_cameras
+    self.neck = build_neck(model, dim_in, dtype=dtype, rngs=rngs)
+    self.decoder = build_decoder(model, dtype=dtype, rngs=rngs)
 
   def features(self, images: jax.Array) -> tuple[dict, int]:
     """images [B,S,H,W,3] -> (tokens of the current time's cameras {layer: [B,N,P,D]}, patch_start_idx)."""
@@ -93,16 +80,16 @@ class VGGTOcc(nnx.Module):
                     intrinsics[:, :n], lidar2cam[:, :n], return_gates=return_gates)
 
 
-def build_neck(model_cfg, dim_in: int, *, dtype, rngs: nnx.Rngs):
+def build_neck(model: ModelConfig, dim_in: int, *, dtype, rngs: nnx.Rngs) -> DPTHead:
   """The DPT neck (VGGT DPTHead layout, so depth_head weights load) over ``model.encoder.layers``."""
-  neck = model_cfg.neck
-  return DPTHead(dim_in, features=neck.features, out_channels=tuple(neck.out_channels),
-                 intermediate_layer_idx=tuple(model_cfg.encoder.layers), dtype=dtype, rngs=rngs)
+  return DPTHead(dim_in, features=model.neck.features, out_channels=model.neck.out_channels,
+                 intermediate_layer_idx=model.encoder.layers, dtype=dtype, rngs=rngs)
 
 
-def build_decoder(model_cfg, *, dtype, rngs: nnx.Rngs) -> OccDecoder:
-  return OccDecoder(model_cfg.head, feat_dim=model_cfg.neck.features, num_levels=4,
-                    num_classes=model_cfg.get('num_classes', 17), dtype=dtype, rngs=rngs)
+def build_decoder(model: ModelConfig, *, dtype, rngs: nnx.Rngs) -> OccDecoder:
+  """The decoder over the neck's 4 pyramid levels."""
+  return OccDecoder(model.head, feat_dim=model.neck.features, num_levels=4, num_classes=model.num_classes,
+                    dtype=dtype, rngs=rngs)
 
 
 def run_head(neck, decoder, tokens, patch_start_idx: int, image_hw, intrinsics, lidar2cam, *,

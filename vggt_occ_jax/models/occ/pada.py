@@ -82,9 +82,9 @@ class PADA(nnx.Module):
   None = all queries at once).
   """
 
-  def __init__(self, dim: int, *, num_heads: int = 4, num_levels: int = 4, num_points: int = 4,
-               stage1: bool = True, stage2: bool = True, stage3: bool = True, offset_init_radius: float = 0.5,
-               query_chunk: int | None = None, dtype=jnp.float32, param_dtype=jnp.float32, rngs: nnx.Rngs):
+  def __init__(self, dim: int, *, num_heads: int, num_levels: int, num_points: int, stage1: bool, stage2: bool,
+               stage3: bool, query_chunk: int | None, offset_init_radius: float = 0.5, dtype=jnp.float32,
+               param_dtype=jnp.float32, rngs: nnx.Rngs):
     if dim % num_heads:
       raise ValueError(f"dim {dim} not divisible by num_heads {num_heads}")
     self.dim, self.num_heads, self.num_levels, self.num_points = dim, num_heads, num_levels, num_points

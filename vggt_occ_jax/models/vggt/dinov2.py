@@ -4,7 +4,7 @@
 (interpolated to the patch grid, see pos_embed.py) added to [cls, patches], then R register tokens inserted
 after cls (no pos-embed), `dino_depth` blocks (LayerNorm eps 1e-6, LayerScale, no qk-norm, no RoPE) and a final
 LayerNorm (eps 1e-6). Param names follow the torch state_dict, so a standalone `dinov2_vit*14_reg`
-checkpoint loads into it (weights_convert).
+checkpoint loads into it (models/vggt/params.py).
 
 `DinoEncoder` runs the ViT on every view independently (paper Table 5 ablation) with the Aggregator's call
 signature: images [B,S,H,W,3] in [0,1] -> (layers [B,S,P,C] after the final norm, patch_start_idx = 1 + R),

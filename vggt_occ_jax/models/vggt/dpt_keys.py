@@ -17,7 +17,7 @@ import re
 
 import numpy as np
 
-from weights_convert.keymap import Rule, conv2d
+from vggt_occ_jax.models.vggt.keymap import Rule, conv2d
 
 # Prefixes of the DPT heads inside a VGGT checkpoint.
 VGGT_PREFIXES = ("point_head.", "depth_head.", "track_head.feature_extractor.")

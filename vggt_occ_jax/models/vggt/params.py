@@ -1,5 +1,9 @@
 """Official VGGT checkpoint -> Flax NNX modules, and the converted (orbax) checkpoint format.
 
+  model = load_aggregator('weights/vggt_1b')                        # a ready Aggregator (DIR or torch file)
+  load_weights(neck, 'weights/vggt_1b', 'depth_head.', strict=False)  # a component into a module
+  load_from_torch(vit, 'vggt.safetensors', 'aggregator.patch_embed.')  # explicitly from a torch file
+
 Components of a VGGT state_dict, by key prefix: `aggregator.` (always converted) and the DPT heads
 `point_head.`, `depth_head.`, `track_head.feature_extractor.` (on request). `camera_head.*`, `track_head.*`
 and the heads not asked for are skipped deliberately; any other key is an error.
@@ -20,10 +24,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from vggt_occ_jax.models.vggt import dpt, dpt_keys, keymap, torch_io
 from vggt_occ_jax.models.vggt.aggregator import Aggregator
 from vggt_occ_jax.models.vggt.config import AggregatorConfig
 from vggt_occ_jax.models.vggt.dinov2 import DinoEncoder, DinoViT
-from weights_convert import io, keymap
 
 AGGREGATOR = "aggregator"
 # VGGT's DPT heads (facebookresearch/vggt@44b3afb, vggt/models/vggt.py): constructor kwargs besides dim_in = 2 * embed_dim.
@@ -37,13 +41,6 @@ SKIPPABLE_PREFIXES = ("camera_head.", "track_head.", "point_head.", "depth_head.
 CONFIG_FILE = "config.json"
 
 
-def _dpt():
-  from vggt_occ_jax.models.vggt import dpt
-  from weights_convert import dpt_keys
-
-  return dpt, dpt_keys
-
-
 def rules_for(module: nnx.Module) -> list[keymap.Rule]:
   """The key table of a module: Aggregator, DinoViT / DinoEncoder (standalone DINOv2 keys) or DPTHead."""
   if isinstance(module, Aggregator):
@@ -52,7 +49,6 @@ def rules_for(module: nnx.Module) -> list[keymap.Rule]:
     return keymap.dino_rules()
   if isinstance(module, DinoEncoder):
     return keymap.dino_rules("patch_embed")
-  dpt, dpt_keys = _dpt()
   if isinstance(module, dpt.DPTHead):
     return dpt_keys.dpt_rules()
   raise TypeError(f"no key table for {type(module).__name__}")
@@ -90,7 +86,6 @@ def _resolve_config(config, shapes_fn) -> AggregatorConfig:
 
 
 def build_head(name: str, cfg: AggregatorConfig, *, dtype=jnp.float32, rngs: nnx.Rngs, kwargs=None) -> nnx.Module:
-  dpt, _ = _dpt()
   return dpt.DPTHead(2 * cfg.embed_dim, **(HEADS[name] if kwargs is None else kwargs), dtype=dtype, rngs=rngs)
 
 
@@ -153,13 +148,13 @@ def convert_checkpoint(checkpoint, output, *, config=None, heads: Sequence[str] 
     head_kwargs = json.loads(pathlib.Path(config).read_text()).get("heads")
   known = {**HEADS, **(head_kwargs or {})}
   head_kwargs = {h: {k: v for k, v in known[h].items() if k != "dim_in"} for h in heads}
-  cfg = _resolve_config(config, lambda: io.read_shapes(checkpoint))
-  check_keys(io.read_shapes(checkpoint), cfg, heads, head_kwargs)
+  cfg = _resolve_config(config, lambda: torch_io.read_shapes(checkpoint))
+  check_keys(torch_io.read_shapes(checkpoint), cfg, heads, head_kwargs)
   output.mkdir(parents=True, exist_ok=True)
   ckptr = ocp.StandardCheckpointer()
   for name in (AGGREGATOR, *heads):  # one component in memory at a time
     module = abstract(component(name, cfg, head_kwargs))
-    tensors = _strip(io.read_state_dict(checkpoint, name + "."), name + ".")
+    tensors = _strip(torch_io.read_state_dict(checkpoint, name + "."), name + ".")
     arrays = keymap.apply_rules(tensors, rules_for(module), param_shapes(module))
     del tensors
     ckptr.save(output / name, _nest(arrays), force=overwrite)
@@ -209,50 +204,51 @@ def restore_component(directory, name: str, shapes: Mapping[keymap.Path, Sequenc
 
 # --- public entry points ---------------------------------------------------------------------------------------
 
+def load_from_torch(module: nnx.Module, path, prefix: str, *, strict: bool = True) -> nnx.Module:
+  """Fills `module` (in place, returned) from the tensors under `prefix` of a torch checkpoint file.
+
+  prefix: e.g. "aggregator." (an Aggregator), "depth_head." (a DPTHead), "aggregator.patch_embed." or "" (a
+  DinoViT / DinoEncoder from a VGGT or a standalone DINOv2 checkpoint). The module's type picks the key table.
+  strict=False ignores tensors the module has no param for (e.g. a neck without the DPT output convs); a
+  missing one is always an error.
+  """
+  return convert_module(module, _strip(torch_io.read_state_dict(path, prefix), prefix), strict=strict)
+
+
+def load_from_converted(module: nnx.Module, directory, prefix: str, *, strict: bool = True) -> nnx.Module:
+  """Fills `module` (in place, returned) from a converted DIR: `prefix` names the component ("aggregator.",
+  "depth_head.", ...) and optionally a sub-module path in it ("aggregator.patch_embed.")."""
+  return fill(module, _restore_sub(module, directory, prefix, strict))
+
+
+def load_weights(module: nnx.Module, checkpoint, prefix: str, *, strict: bool = True) -> nnx.Module:
+  """`load_from_converted` when `checkpoint` is a converted DIR, else `load_from_torch` (what a config's
+  `checkpoint` path may hold)."""
+  load = load_from_converted if is_converted(checkpoint) else load_from_torch
+  return load(module, checkpoint, prefix, strict=strict)
+
+
 def load_aggregator(checkpoint, config=None, *, dtype=jnp.float32, remat: bool = False) -> Aggregator:
   """A ready Aggregator from a converted DIR, a .safetensors or a .pt (config: AggregatorConfig, json path,
   or None = the DIR's config.json / inferred from tensor shapes)."""
   if is_converted(checkpoint) and config is None:
     config = AggregatorConfig.from_dict(json.loads((pathlib.Path(checkpoint) / CONFIG_FILE).read_text())[AGGREGATOR])
-  config = _resolve_config(config, lambda: io.read_shapes(checkpoint))
+  config = _resolve_config(config, lambda: torch_io.read_shapes(checkpoint))
   # Abstract construction (no random init): the strict load fills every param.
   model = nnx.eval_shape(lambda: Aggregator(config, dtype=dtype, remat=remat, rngs=nnx.Rngs(0)))
-  return load_into(model, checkpoint, prefix=AGGREGATOR + ".")
+  return load_weights(model, checkpoint, AGGREGATOR + ".")
 
 
 def load_dino_encoder(checkpoint, config=None, *, prefix: str = "", dtype=jnp.float32,
                       remat: bool = False) -> DinoEncoder:
-  """A per-view DinoEncoder from a standalone DINOv2 state_dict (prefix "") or a VGGT checkpoint
+  """A per-view DinoEncoder from a torch file: a standalone DINOv2 state_dict (prefix "") or a VGGT checkpoint
   (prefix "aggregator.patch_embed."); config: AggregatorConfig, json path, or None = from tensor shapes."""
   if config is None:
-    config = AggregatorConfig.from_dino_shapes(io.read_shapes(checkpoint), prefix)
+    config = AggregatorConfig.from_dino_shapes(torch_io.read_shapes(checkpoint), prefix)
   elif not isinstance(config, AggregatorConfig):
     config = AggregatorConfig.from_json(config)
   model = nnx.eval_shape(lambda: DinoEncoder(config, dtype=dtype, remat=remat, rngs=nnx.Rngs(0)))
-  return load_into(model, checkpoint, prefix=prefix)
-
-
-def load_into(model_or_state, checkpoint, prefix: str = "aggregator.", *, strict: bool = True):
-  """Loads a component of a checkpoint into a module (in place, returned) or into an nnx.State (returned).
-
-  checkpoint: a torch file (keys under `prefix` are used, e.g. "aggregator.", "depth_head.", "" for a standalone
-  DINOv2 state_dict; a DinoViT / DinoEncoder given an aggregator's prefix takes its patch_embed) or a converted
-  DIR (the first part of `prefix` names the component, the rest a sub-module path in it). The target's type
-  picks the key table (Aggregator, DinoViT, DinoEncoder, DPTHead); for an nnx.State, pass the module's graph
-  via nnx.split first and give `model_or_state=(graphdef, state)`. strict=False ignores checkpoint tensors the
-  target has no param for (e.g. a neck without the DPT output convs); missing ones are always an error.
-  """
-  if isinstance(model_or_state, tuple):
-    graphdef, state = model_or_state
-    module = nnx.merge(graphdef, state)
-    load_into(module, checkpoint, prefix, strict=strict)
-    return nnx.state(module)
-  module = model_or_state
-  if is_converted(checkpoint):
-    return fill(module, _restore_sub(module, checkpoint, prefix, strict))
-  if isinstance(module, (DinoViT, DinoEncoder)) and prefix + "patch_embed.pos_embed" in io.read_shapes(checkpoint):
-    prefix += "patch_embed."  # an aggregator's prefix: its ViT
-  return convert_module(module, _strip(io.read_state_dict(checkpoint, prefix), prefix), strict=strict)
+  return load_from_torch(model, checkpoint, prefix)
 
 
 def _restore_sub(module, directory, prefix: str, strict: bool):
@@ -264,9 +260,6 @@ def _restore_sub(module, directory, prefix: str, strict: bool):
     raise FileNotFoundError(f"{directory} has no component for prefix {prefix!r} (converted: {list(names)})")
   rest = prefix[len(name):].strip(".")
   sub = keymap.parse_path(rest) if rest else ()
-  dino = isinstance(module, (DinoViT, DinoEncoder))
-  if dino and name == AGGREGATOR and not sub:
-    sub = ("patch_embed",)  # an aggregator's prefix: its ViT
   want = param_shapes(module)
   cfg = AggregatorConfig.from_dict(meta[AGGREGATOR])
   full = param_shapes(abstract(component(name, cfg, meta["heads"])))

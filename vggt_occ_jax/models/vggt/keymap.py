@@ -16,6 +16,8 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from vggt_occ_jax.errors import UserError
+
 Path = tuple[str | int, ...]
 Transform = Callable[[np.ndarray], np.ndarray]
 
@@ -41,7 +43,7 @@ class Rule:
   transform: Transform = identity
 
 
-class KeyMappingError(ValueError):
+class KeyMappingError(UserError, ValueError):
   """Every problem of one conversion, reported together."""
 
   def __init__(self, missing: Sequence[str], unexpected: Sequence[str], misshaped: Sequence[str]):

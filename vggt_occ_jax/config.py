@@ -1,0 +1,298 @@
+"""Typed run configuration: the ml_collections config of a run, turned into frozen dataclasses once.
+
+  cfg = config.parse(get_config())          # ml_collections.ConfigDict (a configs/*.py file) -> Config
+  model = VGGTOcc(cfg.model, rngs=...)      # the library takes these typed pieces
+
+The config files (`configs/*.py`) are the only place a value is set: every dataclass field is required, a key
+the dataclass does not know is an error (naming its dotted path), and so is a value of the wrong type or outside
+its choices. Lists become tuples, so every config is hashable and comparable. The one nested piece that keeps
+defaults is `AggregatorConfig` (models/vggt/config.py): its defaults are the upstream VGGT constructor's.
+`to_dict(cfg)` gives plain Python (for hashing, logging, or `ml_collections.ConfigDict(...)` to edit and
+re-parse); `dataclasses.replace` edits one level.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import os
+import types
+import typing
+from collections.abc import Mapping
+from typing import Any
+
+from vggt_occ_jax.errors import UserError
+from vggt_occ_jax.models.vggt.config import AggregatorConfig
+
+
+class ConfigError(UserError, ValueError):
+  """A config key that is unknown, missing, or holds a value of the wrong type / outside its choices."""
+
+
+def _choice(where: str, value, choices):
+  if value not in choices:
+    raise ConfigError(f'{where}={value!r} is not one of {tuple(choices)}')
+
+
+@dataclasses.dataclass(frozen=True)
+class AugmentConfig:
+  """Train-split augmentation (data/augment.py): BEV flip of x / y, rotation about z, per-camera zoom."""
+  flip: bool
+  rotate_deg: float
+  resize_max: float
+
+
+@dataclasses.dataclass(frozen=True)
+class SyntheticConfig:
+  """The synthetic scene set (data/synthetic): sizes, seed, keyframes per scene, ground slope, JPEG quality."""
+  num_train: int
+  num_val: int
+  seed: int
+  frames_per_scene: int
+  max_slope_deg: float
+  jpeg_quality: int
+  workers: int  # generator processes (at most the CPU count)
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+  """Where the samples come from and how they are read (data/pipeline.py, data/surroundocc.py)."""
+  kind: str  # 'synthetic' | 'surroundocc'
+  root: str
+  train_info: str
+  val_info: str
+  image_size: tuple[int, int]  # (H, W), multiples of 14
+  grid_size: tuple[int, int, int]  # finest grid (X, Y, Z)
+  pc_range: tuple[float, float, float, float, float, float]  # metres, LiDAR frame
+  num_frames: int  # T; S = 6 T images per sample
+  batch_size: int  # global samples per optimizer step
+  num_workers: int
+  read_threads: int
+  read_prefetch: int | None  # records read ahead (None: two batches)
+  augment: AugmentConfig | None  # None: no augmentation
+  skip_bad_samples: bool
+  with_labels: bool
+  occ_root: str | None  # GT .npy folder (None: each info's occ_path)
+  synthetic: SyntheticConfig
+
+  def __post_init__(self):
+    _choice('config.data.kind', self.kind, ('synthetic', 'surroundocc'))
+
+
+@dataclasses.dataclass(frozen=True)
+class EncoderConfig:
+  """The image encoder: the VGGT aggregator ('vggt') or its DINOv2 ViT alone per view ('dinov2', Table 5)."""
+  kind: str
+  layers: tuple[int, ...]  # aggregator outputs consumed by the neck
+  remat: bool
+  frozen: bool
+  checkpoint: str | None  # converted VGGT weights
+  aggregator: AggregatorConfig
+
+  def __post_init__(self):
+    _choice('config.model.encoder.kind', self.kind, ('vggt', 'dinov2'))
+
+
+@dataclasses.dataclass(frozen=True)
+class NeckConfig:
+  """The DPT neck (VGGT's DPTHead layout, so that depth_head weights load)."""
+  features: int
+  out_channels: tuple[int, int, int, int]
+  checkpoint: str | None  # weights with a depth_head (converted VGGT)
+
+
+@dataclasses.dataclass(frozen=True)
+class PadaConfig:
+  """Projection-Aware Deformable Attention (models/occ/pada.py): heads, points, the three stages, chunking."""
+  num_heads: int
+  num_points: int
+  stage1: bool  # 3D offsets
+  stage2: bool  # Jacobian-biased attention
+  stage3: bool  # view-quality gate
+  query_chunk: int | None  # queries (the batch's) per lax.map chunk; None: all at once
+
+
+BLOCKS = ('cross', 'conv')
+FUSIONS = ('none', 'add', 'scalar', 'channel', 'channel_dw', 'unet')
+
+
+@dataclasses.dataclass(frozen=True)
+class HeadConfig:
+  """The density-aware decoder (models/occ/decoder.py): per-scale widths and blocks, fusion, grids."""
+  grid_size: tuple[int, int, int]  # finest grid; scale s is grid / 2**(n-1-s)
+  pc_range: tuple[float, float, float, float, float, float]
+  dims: tuple[int, ...]  # per scale, coarse to fine
+  blocks: tuple[tuple[str, ...], ...]  # per scale: 'cross' (PA-DA block) | 'conv' (ConvNeXt 3D block)
+  pada: PadaConfig
+  fusion: str
+  gate_hidden: int  # gate MLP Linear(C_prev, gate_hidden)-SiLU-Linear(gate_hidden, C)
+  ffn_ratio: float  # cross blocks' FFN
+  conv_mlp_ratio: float  # conv blocks' MLP
+  remat: bool  # rematerialise every block
+  mlp_chunk: int | None  # voxels (the batch's) per slab of the per-voxel parts; None: one slab
+
+  def __post_init__(self):
+    _choice('config.model.head.fusion', self.fusion, FUSIONS)
+    if len(self.dims) != len(self.blocks):
+      raise ConfigError(f'config.model.head: {len(self.dims)} dims but {len(self.blocks)} block lists')
+    for s, kinds in enumerate(self.blocks):
+      for kind in kinds:
+        _choice(f'config.model.head.blocks[{s}]', kind, BLOCKS)
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+  """VGGTOcc (models/occ/model.py)."""
+  dtype: str  # compute dtype; params stay float32
+  num_classes: int
+  num_cameras: int  # cameras per time step
+  encoder: EncoderConfig
+  neck: NeckConfig
+  head: HeadConfig
+
+  def __post_init__(self):
+    _choice('config.model.dtype', self.dtype, ('float32', 'bfloat16'))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+  """Optimizer, schedule, EMA, loss weights, logging / evaluation / checkpoint cadence (train/)."""
+  steps: int  # optimizer steps
+  lr: float
+  warmup_steps: int
+  end_lr: float
+  weight_decay: float
+  clip_norm: float
+  accum_steps: int  # micro-batch = data.batch_size / accum_steps
+  ema_decay: float
+  ema_warmup: bool  # decay_t = min(ema_decay, (1 + t) / (10 + t))
+  log_every: int
+  tensorboard: bool
+  eval_every: int
+  eval_batches: int  # -1: the whole val split
+  ckpt_every: int
+  keep: int  # checkpoints kept besides the best by val mIoU
+  max_consecutive_nonfinite: int
+  scale_weights: tuple[float, ...]
+  label_smoothing: float
+  lovasz_groups: int  # one Lovasz per group of samples (= data shards: one per device, as DDP)
+
+
+@dataclasses.dataclass(frozen=True)
+class MeshConfig:
+  """Device mesh sizes (train/mesh.py); -1 takes the devices the other axis leaves."""
+  data: int
+  fsdp: int
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+  """A whole run."""
+  seed: int
+  workdir: str
+  data: DataConfig
+  model: ModelConfig
+  train: TrainConfig
+  mesh: MeshConfig
+
+
+def _plain(value):
+  """ConfigDict / mapping / list values as plain Python (lists -> tuples, mappings -> dicts)."""
+  if hasattr(value, 'to_dict'):
+    value = value.to_dict()
+  if isinstance(value, Mapping):
+    return {k: _plain(v) for k, v in value.items()}
+  if isinstance(value, (list, tuple)):
+    return tuple(_plain(v) for v in value)
+  return value
+
+
+def _matches(value, hint) -> bool:
+  """Whether a plain value fits a field's type hint (int for float, None for optional, tuples element-wise)."""
+  origin, args = typing.get_origin(hint), typing.get_args(hint)
+  if hint is Any:
+    return True
+  if origin in (typing.Union, types.UnionType):
+    return any(_matches(value, a) for a in args)
+  if hint is type(None):
+    return value is None
+  if origin is tuple:
+    if not isinstance(value, tuple):
+      return False
+    if len(args) == 2 and args[1] is Ellipsis:
+      return all(_matches(v, args[0]) for v in value)
+    return len(value) == len(args) and all(_matches(v, a) for v, a in zip(value, args))
+  if hint is float:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+  if hint is int:
+    return isinstance(value, int) and not isinstance(value, bool)
+  return isinstance(value, hint)
+
+
+def _dataclass_of(hint):
+  """The dataclass in a hint (``X`` or ``X | None``), else None."""
+  for h in (hint, *typing.get_args(hint)):
+    if dataclasses.is_dataclass(h):
+      return h
+  return None
+
+
+def from_dict(cls, d, where: str):
+  """Builds dataclass ``cls`` from a mapping whose keys are exactly its fields (recursively); ``where`` is the
+  dotted path of ``d`` in the config, named in every error."""
+  d = _plain(d)
+  if not isinstance(d, Mapping):
+    raise ConfigError(f'{where}: expected a group of keys, got {d!r}')
+  if cls is AggregatorConfig:
+    try:
+      return AggregatorConfig.from_dict(d)
+    except (TypeError, ValueError) as e:
+      raise ConfigError(f'{where}: {e}') from None
+  hints = typing.get_type_hints(cls)
+  names = [f.name for f in dataclasses.fields(cls)]
+  unknown, missing = sorted(set(d) - set(names)), [n for n in names if n not in d]
+  if unknown:
+    raise ConfigError(f'{where}: unknown key(s) {", ".join(f"{where}.{k}" for k in unknown)} '
+                      f'(known: {", ".join(names)})')
+  if missing:
+    raise ConfigError(f'{where}: missing key(s) {", ".join(f"{where}.{k}" for k in missing)}')
+  kw = {}
+  for name in names:
+    value, hint, path = d[name], hints[name], f'{where}.{name}'
+    sub = _dataclass_of(hint)
+    if sub is not None and value is not None:
+      kw[name] = from_dict(sub, value, path)
+    elif _matches(value, hint):
+      kw[name] = float(value) if hint is float else value
+    else:
+      raise ConfigError(f'{path}={value!r} is not a {_hint_name(hint)}')
+  return cls(**kw)
+
+
+def _hint_name(hint) -> str:
+  return str(hint).replace('typing.', '') if typing.get_origin(hint) else hint.__name__
+
+
+def load_file(path) -> Any:
+  """The ml_collections config of a config file's `get_config()` (what train.py's --config takes)."""
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f'{path}: no such config file')
+  spec = importlib.util.spec_from_file_location('config_file', path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  if not hasattr(module, 'get_config'):
+    raise ConfigError(f'{path}: a config file defines get_config()')
+  return module.get_config()
+
+
+def parse(cfg) -> Config:
+  """The typed, validated Config of an ml_collections config (or a plain nested mapping)."""
+  return from_dict(Config, cfg, 'config')
+
+
+def to_dict(cfg) -> dict:
+  """Plain nested dicts of a typed config (tuples kept); ``parse(to_dict(c)) == c``."""
+  if isinstance(cfg, AggregatorConfig):
+    return dict(dataclasses.asdict(cfg), aa_order=tuple(cfg.aa_order))
+  return {f.name: (to_dict(v) if dataclasses.is_dataclass(v) else v)
+          for f in dataclasses.fields(cfg) for v in [getattr(cfg, f.name)]}
