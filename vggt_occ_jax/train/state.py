@@ -14,6 +14,7 @@ from typing import Any
 import flax
 import jax
 import jax.numpy as jnp
+import optax
 from flax import nnx
 
 
@@ -58,5 +59,5 @@ def ema_decay_at(step: jax.Array, decay: float, warmup: bool) -> jax.Array:
 
 
 def ema_update(ema, params, decay: jax.Array):
-  """ema <- decay * ema + (1 - decay) * params (in float32)."""
-  return jax.tree.map(lambda e, p: (decay * e + (1.0 - decay) * p).astype(e.dtype), ema, params)
+  """ema <- decay * ema + (1 - decay) * params (``optax.incremental_update`` with step size 1 - decay)."""
+  return optax.incremental_update(params, ema, 1.0 - decay)
