@@ -10,9 +10,7 @@ Writes <out>/<split>_T<T>_step<step>.json (metrics, counts) and .md (the paper's
 predictions per scale with the fusion gates between them, ground truth). <out> defaults to <workdir>/eval.
 """
 
-from absl import app
-from absl import flags
-from absl import logging
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 import configs
@@ -34,8 +32,8 @@ _PROGRESS = flags.DEFINE_bool('progress', True, 'show progress bars')
 
 def main(argv):
   del argv
-  from vggt_occ_jax import config  # pylint: disable=g-import-not-at-top
-  from vggt_occ_jax.train.eval_job import eval_config, run_eval  # pylint: disable=g-import-not-at-top
+  from vggt_occ_jax import config
+  from vggt_occ_jax.train.eval_job import eval_config, run_eval
   if not flags.FLAGS['verbosity'].present:  # orbax logs every save at INFO; --verbosity=0 shows it
     logging.set_verbosity(logging.WARNING)
   cfg = eval_config(config.parse(_CONFIG.value), _WORKDIR.value, _NUM_FRAMES.value)

@@ -14,9 +14,7 @@ import json
 import os
 import sys
 
-from absl import app
-from absl import flags
-from absl import logging
+from absl import app, flags, logging
 from ml_collections import config_flags
 
 import configs
@@ -38,7 +36,7 @@ _PROGRESS = flags.DEFINE_bool('progress', True, 'show progress bars')
 
 def init_distributed():
   """jax.distributed.initialize when asked (flags / env); gloo collectives for CPU devices."""
-  import jax  # pylint: disable=g-import-not-at-top
+  import jax
   if not (_DISTRIBUTED.value or _COORDINATOR.value):
     return
   jax.config.update('jax_cpu_collectives_implementation', 'gloo')  # only affects the CPU backend
@@ -53,17 +51,17 @@ def main(argv):
   if not flags.FLAGS['verbosity'].present:  # orbax logs every save at INFO; --verbosity=0 shows it
     logging.set_verbosity(logging.WARNING)
   init_distributed()
-  import jax  # pylint: disable=g-import-not-at-top
-  from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
-  from vggt_occ_jax.train import loop  # pylint: disable=g-import-not-at-top
-  from vggt_occ_jax.train import prior  # pylint: disable=g-import-not-at-top
-  from vggt_occ_jax.train.evaluate import results_table  # pylint: disable=g-import-not-at-top
-  from vggt_occ_jax import config  # pylint: disable=g-import-not-at-top
+  import jax
+  from jax.experimental import multihost_utils
+
+  from vggt_occ_jax import config
+  from vggt_occ_jax.train import loop, prior
+  from vggt_occ_jax.train.evaluate import results_table
 
   cfg = config.parse(_CONFIG.value)
   if cfg.data.kind == 'synthetic':
     if jax.process_index() == 0:
-      from vggt_occ_jax.data import synthetic  # pylint: disable=g-import-not-at-top
+      from vggt_occ_jax.data import synthetic
       synthetic.ensure_dataset(cfg.data)
     multihost_utils.sync_global_devices('synthetic dataset ready')
   task = loop.occupancy_task()

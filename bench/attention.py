@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import machine  # bench/machine.py
 import os
 import statistics
 import time
 
-SIZES = {"frame": (6, 581), "global": (1, 3486)}  # (batch, tokens); DINO blocks use the frame size
+import machine  # bench/machine.py
+
+SIZES = {'frame': (6, 581), 'global': (1, 3486)}  # (batch, tokens); DINO blocks use the frame size
 HEADS, HD = 6, 64
 
 
@@ -32,7 +33,7 @@ def timeit(fn, runs: int) -> dict:
     fn()
     wall.append(time.perf_counter() - t0)
     cpu.append(time.process_time() - c0)
-  return {"min_s": min(wall), "median_s": statistics.median(wall), "cpu_s": statistics.median(cpu)}
+  return {'min_s': min(wall), 'median_s': statistics.median(wall), 'cpu_s': statistics.median(cpu)}
 
 
 def jax_attention(dtype_name, runs):
@@ -42,17 +43,17 @@ def jax_attention(dtype_name, runs):
   from vggt_occ_jax.models.vggt import attention as attn
 
   dtype = jnp.dtype(dtype_name)
-  impls = {"reference": attn.attention_reference, "chunked": attn.attention_chunked,
-           "xla_dpa": lambda q, k, v: jax.nn.dot_product_attention(q, k, v)}
+  impls = {'reference': attn.attention_reference, 'chunked': attn.attention_chunked,
+           'xla_dpa': lambda q, k, v: jax.nn.dot_product_attention(q, k, v)}
   for blk in (64, 128, 256, 512):
-    impls[f"chunked_{blk}"] = lambda q, k, v, blk=blk: attn.attention_chunked(q, k, v, block=blk)
+    impls[f'chunked_{blk}'] = lambda q, k, v, blk=blk: attn.attention_chunked(q, k, v, block=blk)
   out = {}
   for kind, (b, n) in SIZES.items():
     q, k, v = (jax.random.normal(kk, (b, n, HEADS, HD), jnp.float32).astype(dtype)
                for kk in jax.random.split(jax.random.key(0), 3))
     for name, f in impls.items():
       fj = jax.jit(f)
-      out[f"{kind}/{name}"] = timeit(lambda: jax.block_until_ready(fj(q, k, v)), runs)
+      out[f'{kind}/{name}'] = timeit(lambda: jax.block_until_ready(fj(q, k, v)), runs)
   return out
 
 
@@ -65,7 +66,7 @@ def torch_attention(dtype_name, runs):
   for kind, (b, n) in SIZES.items():
     q, k, v = (torch.randn(b, HEADS, n, HD).to(dtype) for _ in range(3))
     with torch.inference_mode():
-      out[f"{kind}/torch_sdpa"] = timeit(lambda: torch.nn.functional.scaled_dot_product_attention(q, k, v), runs)
+      out[f'{kind}/torch_sdpa'] = timeit(lambda: torch.nn.functional.scaled_dot_product_attention(q, k, v), runs)
   return out
 
 
@@ -79,8 +80,8 @@ def jax_blocks(dtype_name, runs):
 
   dtype = jnp.dtype(dtype_name)
   tables = rope.rope_tables(rope.token_positions((18, 32), 5), HD, 100.0)
-  kinds = {"dino": (False, 1e-6, "frame", None), "frame": (True, 1e-5, "frame", tables),
-           "global": (True, 1e-5, "global", tuple(jnp.tile(t, (6, 1)) for t in tables))}
+  kinds = {'dino': (False, 1e-6, 'frame', None), 'frame': (True, 1e-5, 'frame', tables),
+           'global': (True, 1e-5, 'global', tuple(jnp.tile(t, (6, 1)) for t in tables))}
   out = {}
   rng = np.random.default_rng(0)
   for kind, (qk_norm, eps, size, tab) in kinds.items():
@@ -91,7 +92,7 @@ def jax_blocks(dtype_name, runs):
     state = jax.tree.map(lambda s: jnp.asarray(0.05 * rng.standard_normal(s.shape), jnp.float32), state)
     x = jnp.asarray(rng.standard_normal((*SIZES[size], 384)), dtype)
     f = jax.jit(lambda st, x, tab=tab: nnx.merge(graphdef, st)(x, tab))
-    out[f"block/{kind}"] = timeit(lambda: jax.block_until_ready(f(state, x)), runs)
+    out[f'block/{kind}'] = timeit(lambda: jax.block_until_ready(f(state, x)), runs)
   return out
 
 
@@ -129,34 +130,34 @@ def torch_blocks(dtype_name, runs):
       return x + self.g2 * self.fc2(torch.nn.functional.gelu(self.fc1(self.norm2(x))))
 
   out = {}
-  for kind, (qk_norm, eps, size) in {"dino": (False, 1e-6, "frame"), "frame": (True, 1e-5, "frame"),
-                                     "global": (True, 1e-5, "global")}.items():
+  for kind, (qk_norm, eps, size) in {'dino': (False, 1e-6, 'frame'), 'frame': (True, 1e-5, 'frame'),
+                                     'global': (True, 1e-5, 'global')}.items():
     b, n = SIZES[size]
     block = Block(qk_norm, eps).to(dtype).eval()
     x = torch.randn(b, n, 384).to(dtype)
     cos, sin = torch.randn(n, HD).to(dtype), torch.randn(n, HD).to(dtype)
     with torch.inference_mode():
-      out[f"block/{kind}_torch"] = timeit(lambda: block(x, cos, sin), runs)
+      out[f'block/{kind}_torch'] = timeit(lambda: block(x, cos, sin), runs)
   return out
 
 
 def encoder_estimate(res: dict, suffix: str) -> float | None:
-  keys = [f"block/dino{suffix}", f"block/frame{suffix}", f"block/global{suffix}"]
+  keys = [f'block/dino{suffix}', f'block/frame{suffix}', f'block/global{suffix}']
   if not all(k in res for k in keys):
     return None
-  return sum(m * res[k]["min_s"] for m, k in zip((12, 8, 8), keys))
+  return sum(m * res[k]['min_s'] for m, k in zip((12, 8, 8), keys))
 
 
 def main():
   ap = argparse.ArgumentParser()
-  ap.add_argument("--runs", type=int, default=5)
-  ap.add_argument("--dtypes", default="float32,bfloat16")
-  ap.add_argument("--no-torch", action="store_true")
-  ap.add_argument("--no-blocks", action="store_true")
+  ap.add_argument('--runs', type=int, default=5)
+  ap.add_argument('--dtypes', default='float32,bfloat16')
+  ap.add_argument('--no-torch', action='store_true')
+  ap.add_argument('--no-blocks', action='store_true')
   args = ap.parse_args()
   load_before = os.getloadavg()
   results = {}
-  for dt in args.dtypes.split(","):
+  for dt in args.dtypes.split(','):
     res = jax_attention(dt, args.runs)
     if not args.no_torch:
       res.update(torch_attention(dt, args.runs))
@@ -164,14 +165,14 @@ def main():
       res.update(jax_blocks(dt, args.runs))
       if not args.no_torch:
         res.update(torch_blocks(dt, args.runs))
-    res["encoder_blocks_estimate_s"] = {"jax": encoder_estimate(res, ""), "torch": encoder_estimate(res, "_torch")}
-    results[dt] = {k: ({kk: round(vv, 5) for kk, vv in v.items()} if isinstance(v, dict) and "min_s" in v else v)
+    res['encoder_blocks_estimate_s'] = {'jax': encoder_estimate(res, ''), 'torch': encoder_estimate(res, '_torch')}
+    results[dt] = {k: ({kk: round(vv, 5) for kk, vv in v.items()} if isinstance(v, dict) and 'min_s' in v else v)
                    for k, v in res.items()}
-  print(json.dumps({"bench": "attention", "results": results, "loadavg_before": load_before,
-                    "loadavg_after": os.getloadavg(),
-                    "machine": machine.describe(),
-                    "xla_flags": os.environ.get("XLA_FLAGS", "")}, indent=1))
+  print(json.dumps({'bench': 'attention', 'results': results, 'loadavg_before': load_before,
+                    'loadavg_after': os.getloadavg(),
+                    'machine': machine.describe(),
+                    'xla_flags': os.environ.get('XLA_FLAGS', '')}, indent=1))
 
 
-if __name__ == "__main__":
+if __name__ == '__main__':
   main()

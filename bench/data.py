@@ -14,7 +14,6 @@
 import argparse
 import dataclasses
 import json
-import machine  # bench/machine.py
 import os
 import pathlib
 import pickle
@@ -25,12 +24,13 @@ import sys
 import tempfile
 import time
 
+import machine  # bench/machine.py
 import numpy as np
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-from configs import surroundocc_nuscenes, synthetic_tiny  # pylint: disable=g-import-not-at-top,wrong-import-position
-from vggt_occ_jax import config  # pylint: disable=g-import-not-at-top,wrong-import-position
-from vggt_occ_jax.data import pipeline, surroundocc, synthetic  # pylint: disable=g-import-not-at-top,wrong-import-position
+from configs import surroundocc_nuscenes, synthetic_tiny
+from vggt_occ_jax import config
+from vggt_occ_jax.data import pipeline, surroundocc, synthetic
 
 
 def _demo_root(tmp, copies):

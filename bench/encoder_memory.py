@@ -9,12 +9,12 @@ returning the DPT layers (4, 11, 17, 23). Prints one JSON object (sizes in MiB).
 
 import argparse
 import json
-import machine  # bench/machine.py
 import resource
 import time
 
 import jax
 import jax.numpy as jnp
+import machine  # bench/machine.py
 from flax import nnx
 
 from vggt_occ_jax.models.vggt.aggregator import Aggregator, AggregatorConfig
@@ -45,23 +45,23 @@ def analyse(cfg, *, frames, hw, layers, dtype, param_dtype, remat):
 
 def main():
   ap = argparse.ArgumentParser()
-  ap.add_argument("--frames", type=int, nargs="+", default=[6, 12])
-  ap.add_argument("--hw", type=int, nargs=2, default=[378, 672])
-  ap.add_argument("--layers", type=int, nargs="+", default=[4, 11, 17, 23])
-  ap.add_argument("--dtype", default="bfloat16")
-  ap.add_argument("--param-dtype", default="float32")
-  ap.add_argument("--remat", action="store_true")
+  ap.add_argument('--frames', type=int, nargs='+', default=[6, 12])
+  ap.add_argument('--hw', type=int, nargs=2, default=[378, 672])
+  ap.add_argument('--layers', type=int, nargs='+', default=[4, 11, 17, 23])
+  ap.add_argument('--dtype', default='bfloat16')
+  ap.add_argument('--param-dtype', default='float32')
+  ap.add_argument('--remat', action='store_true')
   args = ap.parse_args()
   cfg = AggregatorConfig.vggt_1b()
   runs = [analyse(cfg, frames=s, hw=tuple(args.hw), layers=tuple(args.layers), dtype=jnp.dtype(args.dtype),
                   param_dtype=jnp.dtype(args.param_dtype), remat=args.remat) for s in args.frames]
   print(json.dumps(dict(
-    bench="encoder_memory", model="VGGT-1B aggregator", compiled_for=jax.devices()[0].platform, executed=False,
+    bench='encoder_memory', model='VGGT-1B aggregator', compiled_for=jax.devices()[0].platform, executed=False,
     image_hw=args.hw, layers=args.layers, dtype=args.dtype, param_dtype=args.param_dtype, remat=args.remat,
     attention="attention.attention(impl='auto') as compiled for this backend", runs=runs,
     machine=machine.describe(),
     peak_rss_mib=round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, 1))))
 
 
-if __name__ == "__main__":
+if __name__ == '__main__':
   main()

@@ -3,19 +3,20 @@
 h_prev [1,100,100,8,256] (S1 output) and h_curr [1,200,200,16,64] (S2 after its blocks) -> fused [1,200,200,16,64].
 FLOPs = compiled cost analysis on CPU (2 per multiply-add, elementwise ops counted too); parameters and inputs
 are abstract, nothing is run. The depthwise conv is counted as lax grouped conv (the GPU/TPU path): the CPU
-path is a 27-trip loop, which XLA's cost analysis counts once. Also prints a per-op breakdown of 'channel_dw', the patch split that produces
-the S2 queries (not part of the fusion), and the SurroundOcc counts of fixtures/occ/decoder_flops.json.
+path is a 27-trip loop, which XLA's cost analysis counts once. Also prints a per-op breakdown of
+'channel_dw', the patch split that produces the S2 queries (not part of the fusion), and the SurroundOcc counts of
+fixtures/occ/decoder_flops.json.
 
   python bench/fusion_flops.py
 """
 
 import json
-import machine  # bench/machine.py
 import pathlib
 import resource
 
 import jax
 import jax.numpy as jnp
+import machine  # bench/machine.py
 from flax import nnx
 
 from vggt_occ_jax.models.occ import blocks
@@ -53,7 +54,8 @@ def module_flops(make, *shapes):
 def main():
   g = 1e-9
   blocks.DW_IMPL = 'conv'  # count the depthwise conv as one op (the GPU/TPU path), see the module docstring
-  variants = {v: module_flops(lambda r, v=v: Fusion(v, 256, 64, gate_hidden=64, rngs=r), COARSE, FINE) * g for v in VARIANTS}
+  variants = {v: module_flops(lambda r, v=v: Fusion(v, 256, 64, gate_hidden=64, rngs=r), COARSE, FINE) * g
+              for v in VARIANTS}
   lin = lambda i, o: (lambda r: nnx.Linear(i, o, rngs=r))
   breakdown = dict(
       proj_linear_256to64_at_S1=module_flops(lin(256, 64), COARSE),

@@ -16,12 +16,13 @@ machine is shared: 24 GB); the compiled FLOP count is reported too.
 
 import argparse
 import json
-import machine  # bench/machine.py
 import resource
 import statistics
 import subprocess
 import sys
 import time
+
+import machine  # bench/machine.py
 
 PATCH_HW = (27, 48)
 
@@ -121,7 +122,8 @@ def main():
     try:
       r = subprocess.run(cmd, capture_output=True, text=True, timeout=a.timeout, check=False)
       lines = [l for l in r.stdout.splitlines() if l.startswith('{')]
-      results.append(json.loads(lines[-1]) if lines else dict(config=conf, error=[l for l in r.stderr.splitlines() if 'Error' in l or 'error' in l][-5:] or r.stderr[-1500:]))
+      errors = [l for l in r.stderr.splitlines() if 'Error' in l or 'error' in l][-5:] or r.stderr[-1500:]
+      results.append(json.loads(lines[-1]) if lines else dict(config=conf, error=errors))
     except subprocess.TimeoutExpired:
       results.append(dict(config=conf, error=f'timeout {a.timeout}s'))
   print(json.dumps(dict(

@@ -11,16 +11,17 @@ ms_deform_sample alone) and sigma_min on the Jacobians at p_ref of all queries x
 
 import argparse
 import json
-import machine  # bench/machine.py
 import os
 import resource
 import subprocess
 import sys
 import time
 
+import machine  # bench/machine.py
+
 LEVELS = ((14, 24), (27, 48), (54, 96), (108, 192))
 IMAGE_HW = (378, 672)
-RIG = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "fixtures", "occ", "nuscenes_rig_demo.json")
+RIG = os.path.join(os.path.dirname(__file__), '..', '..', 'shared', 'fixtures', 'occ', 'nuscenes_rig_demo.json')
 
 
 def _setup(queries, dtype_name, stages=(True, True, True), chunk=None):
@@ -33,14 +34,14 @@ def _setup(queries, dtype_name, stages=(True, True, True), chunk=None):
   from vggt_occ_jax.geometry.voxels import voxel_centers
   from vggt_occ_jax.models.occ.pada import PADA
 
-  dtype = {"fp32": jnp.float32, "bf16": jnp.bfloat16}[dtype_name]
-  path = os.environ.get("VGGT_OCC_RIG", RIG)
+  dtype = {'fp32': jnp.float32, 'bf16': jnp.bfloat16}[dtype_name]
+  path = os.environ.get('VGGT_OCC_RIG', RIG)
   with open(path) as f:
     rig = json.load(f)
-  names = rig["camera_order"]
+  names = rig['camera_order']
   scale = np.diag([IMAGE_HW[1] / 1600, IMAGE_HW[0] / 900, 1.0])
-  ks = np.stack([scale @ np.asarray(rig["cams"][c]["cam2img"]) for c in names])[None]
-  ext = np.stack([np.asarray(rig["cams"][c]["lidar2cam"]) for c in names])[None]
+  ks = np.stack([scale @ np.asarray(rig['cams'][c]['cam2img']) for c in names])[None]
+  ext = np.stack([np.asarray(rig['cams'][c]['lidar2cam']) for c in names])[None]
   cam = PinholeCamera(jnp.asarray(ks, jnp.float32), jnp.asarray(ext, jnp.float32), IMAGE_HW)
   ref = voxel_centers((100, 100, 8), (-50, -50, -5, 50, 50, 3)).reshape(1, -1, 3)
   ref = jnp.tile(ref, (1, -(-queries // ref.shape[1]), 1))[:, :queries]
@@ -84,13 +85,13 @@ def worker(mode, dtype_name, queries, chunk, runs, stages=(True, True, True)):
   def forward(params, query, feats):
     return nnx.merge(graphdef, params)(query, ref, feats, cam)
 
-  if mode == "fwd":
+  if mode == 'fwd':
     fn = forward
-  elif mode == "fwdbwd":
+  elif mode == 'fwdbwd':
     def fn(params, query, feats):
       loss = lambda *a: jnp.sum(forward(*a).astype(jnp.float32))
       return jax.grad(loss, argnums=(0, 1, 2))(params, query, feats)
-  elif mode == "sampling":  # ms_deform_sample alone, on the layer's sample count
+  elif mode == 'sampling':  # ms_deform_sample alone, on the layer's sample count
     from vggt_occ_jax.ops.sampling import ms_deform_sample
     s = sum(h * w for h, w in LEVELS)
     value = jax.random.normal(jax.random.key(1), (6, s, 4, 64), query.dtype)
@@ -101,7 +102,7 @@ def worker(mode, dtype_name, queries, chunk, runs, stages=(True, True, True)):
   else:
     raise ValueError(mode)
   out = _timeit(fn, (params, query, feats), runs)
-  out["peak_rss_gib"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)
+  out['peak_rss_gib'] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20, 3)
   return out
 
 
@@ -113,7 +114,7 @@ def sigma_bench(queries, runs):
 
   from vggt_occ_jax.geometry.jacobian import projection_jacobian, sigma_min, sigma_min_svd
 
-  _, _, _, ref, _, cam = _setup(queries, "fp32")
+  _, _, _, ref, _, cam = _setup(queries, 'fp32')
   jac, (_, _, seen) = jax.jit(lambda r: projection_jacobian(cam, r[:, None], with_projection=True))(ref)
   jac, seen = jac.reshape(-1, 2, 3), seen.reshape(-1)
   closed = _timeit(sigma_min, (jac,), runs)
@@ -124,14 +125,14 @@ def sigma_bench(queries, runs):
   rel = lambda x, y: np.abs(np.asarray(x, np.float64) - y) / np.maximum(np.abs(y), 1e-30)
   diff = rel(a, np.asarray(b, np.float64))
   seen = np.asarray(seen)
-  return dict(num_jacobians=int(jac.shape[0]), points="p_ref of every query in every camera (seen or not)",
-              closed_form=closed, svd=svd, speedup=round(svd["median_s"] / closed["median_s"], 1),
+  return dict(num_jacobians=int(jac.shape[0]), points='p_ref of every query in every camera (seen or not)',
+              closed_form=closed, svd=svd, speedup=round(svd['median_s'] / closed['median_s'], 1),
               max_rel_diff=float(diff.max()), max_rel_diff_seen=float(diff[seen].max()),
               max_rel_err_vs_f64_closed=float(rel(a, exact).max()), max_rel_err_vs_f64_svd=float(rel(b, exact).max()))
 
 
 def _run_child(args, *extra):
-  cmd = [sys.executable, __file__, "--queries", str(args.queries), "--chunk", str(args.chunk), "--runs",
+  cmd = [sys.executable, __file__, '--queries', str(args.queries), '--chunk', str(args.chunk), '--runs',
          str(args.runs), *extra]
   res = subprocess.run(cmd, capture_output=True, text=True, timeout=args.child_timeout)
   if res.returncode:
@@ -141,44 +142,45 @@ def _run_child(args, *extra):
 
 def main():
   p = argparse.ArgumentParser()
-  p.add_argument("--queries", type=int, default=80000)
-  p.add_argument("--chunk", type=int, default=10000, help="query chunk (lax.map + remat); 0 = one pass")
-  p.add_argument("--runs", type=int, default=3, help="timed runs after one warm-up; 0 = compile only (memory)")
-  p.add_argument("--child-timeout", type=int, default=900)
-  p.add_argument("--breakdown", action="store_true", help="also time the stages' shares (5 more processes)")
-  p.add_argument("--worker", nargs="+", help=argparse.SUPPRESS)
+  p.add_argument('--queries', type=int, default=80000)
+  p.add_argument('--chunk', type=int, default=10000, help='query chunk (lax.map + remat); 0 = one pass')
+  p.add_argument('--runs', type=int, default=3, help='timed runs after one warm-up; 0 = compile only (memory)')
+  p.add_argument('--child-timeout', type=int, default=900)
+  p.add_argument('--breakdown', action='store_true', help="also time the stages' shares (5 more processes)")
+  p.add_argument('--worker', nargs='+', help=argparse.SUPPRESS)
   args = p.parse_args()
   chunk = args.chunk or None
   if args.worker:
     mode, dtype_name, *stages = args.worker
     st = tuple(bool(int(c)) for c in stages[0]) if stages else (True, True, True)
-    res = sigma_bench(args.queries, args.runs) if mode == "sigma" else worker(mode, dtype_name, args.queries, chunk,
+    res = sigma_bench(args.queries, args.runs) if mode == 'sigma' else worker(mode, dtype_name, args.queries, chunk,
                                                                              args.runs, st)
     print(json.dumps(res))
     return
 
   result = dict(
-      bench="pada", machine=machine.describe(), loadavg_start=os.getloadavg(), queries=args.queries, cameras=6,
+      bench='pada', machine=machine.describe(), loadavg_start=os.getloadavg(), queries=args.queries, cameras=6,
       heads=4, levels=LEVELS, points=4, channels=256,
       query_chunk=chunk, runs=args.runs)
   def record(key, *extra):
-    result[key] = _run_child(args, "--worker", *extra)
+    result[key] = _run_child(args, '--worker', *extra)
     print(json.dumps({key: result[key]}), file=sys.stderr, flush=True)  # progress, salvageable
     return result[key]
 
   if args.runs:
-    record("sigma_min", "sigma", "fp32")
-  for dtype_name in ("fp32", "bf16"):
-    for mode in ("fwd", "fwdbwd"):
-      record(f"{dtype_name}_{mode}", mode, dtype_name)
+    record('sigma_min', 'sigma', 'fp32')
+  for dtype_name in ('fp32', 'bf16'):
+    for mode in ('fwd', 'fwdbwd'):
+      record(f'{dtype_name}_{mode}', mode, dtype_name)
   if args.breakdown:  # fp32 forward median with stages added one at a time, and the sampler alone
-    result["fp32_fwd_breakdown_s"] = {
-        **{f"stages_{s}": record(f"fp32_fwd_stages_{s}", "fwd", "fp32", s).get("median_s") for s in ("000", "100", "110")},
-        "stages_111": result["fp32_fwd"].get("median_s"),
-        "ms_deform_sample_only": record("fp32_sampling", "sampling", "fp32").get("median_s")}
-  result["loadavg_end"] = os.getloadavg()
+    result['fp32_fwd_breakdown_s'] = {
+        **{f'stages_{s}': record(f'fp32_fwd_stages_{s}', 'fwd', 'fp32', s).get('median_s')
+           for s in ('000', '100', '110')},
+        'stages_111': result['fp32_fwd'].get('median_s'),
+        'ms_deform_sample_only': record('fp32_sampling', 'sampling', 'fp32').get('median_s')}
+  result['loadavg_end'] = os.getloadavg()
   print(json.dumps(result))
 
 
-if __name__ == "__main__":
+if __name__ == '__main__':
   main()

@@ -11,11 +11,12 @@ one, so the temp figure is indicative; arguments/outputs (state, frozen weights,
 
 import argparse
 import json
-import machine  # bench/machine.py
 import os
 import resource
 import sys
 import time
+
+import machine  # bench/machine.py
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -37,11 +38,12 @@ def main():
   os.environ['JAX_PLATFORMS'] = 'cpu'
   os.environ['XLA_FLAGS'] = f'--xla_force_host_platform_device_count={args.devices}'
   sys.path.insert(0, ROOT)
-  import jax  # pylint: disable=g-import-not-at-top
-  import numpy as np  # pylint: disable=g-import-not-at-top
-  from configs import surroundocc_nuscenes  # pylint: disable=g-import-not-at-top
-  from vggt_occ_jax import config  # pylint: disable=g-import-not-at-top
-  from vggt_occ_jax.train import loop  # pylint: disable=g-import-not-at-top
+  import jax
+  import numpy as np
+
+  from configs import surroundocc_nuscenes
+  from vggt_occ_jax import config
+  from vggt_occ_jax.train import loop
 
   cfg = surroundocc_nuscenes.get_config()
   cfg.mesh.fsdp = args.fsdp

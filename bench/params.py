@@ -9,10 +9,10 @@ listed apart.
 """
 
 import json
-import machine  # bench/machine.py
 import resource
 
 import jax
+import machine  # bench/machine.py
 from flax import nnx
 
 from configs import surroundocc_nuscenes

@@ -11,7 +11,6 @@ real.
 
 import argparse
 import json
-import machine  # bench/machine.py
 import os
 import resource
 import statistics
@@ -19,12 +18,15 @@ import subprocess
 import sys
 import time
 
+import machine  # bench/machine.py
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
 
 def random_batch(cfg, batch: int, seed: int = 0) -> dict:
-  import numpy as np  # pylint: disable=g-import-not-at-top
-  from vggt_occ_jax.data import rig  # pylint: disable=g-import-not-at-top
+  import numpy as np
+
+  from vggt_occ_jax.data import rig
   rng = np.random.default_rng(seed)
   h, w = cfg.data.image_size
   s = 6 * cfg.data.num_frames
@@ -39,10 +41,12 @@ def random_batch(cfg, batch: int, seed: int = 0) -> dict:
 
 def child(args):
   sys.path.insert(0, ROOT)
-  import jax  # pylint: disable=g-import-not-at-top
-  from configs import synthetic_tiny  # pylint: disable=g-import-not-at-top
-  from vggt_occ_jax import config  # pylint: disable=g-import-not-at-top
-  from vggt_occ_jax.train import loop, mesh as mesh_lib  # pylint: disable=g-import-not-at-top
+  import jax
+
+  from configs import synthetic_tiny
+  from vggt_occ_jax import config
+  from vggt_occ_jax.train import loop
+  from vggt_occ_jax.train import mesh as mesh_lib
 
   cfg = synthetic_tiny.get_config()
   cfg.data.batch_size = args.batch

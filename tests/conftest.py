@@ -12,13 +12,13 @@ import pathlib
 
 import pytest
 
-os.environ.setdefault("JAX_PLATFORMS", "cpu")
+os.environ.setdefault('JAX_PLATFORMS', 'cpu')
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
 def fixtures_dir() -> pathlib.Path:
-  return pathlib.Path(os.environ.get("VGGT_OCC_FIXTURES", REPO_ROOT.parent / "shared" / "fixtures"))
+  return pathlib.Path(os.environ.get('VGGT_OCC_FIXTURES', REPO_ROOT.parent / 'shared' / 'fixtures'))
 
 
 class Found(list):
@@ -36,24 +36,24 @@ class Found(list):
 def find(pattern: str, keep=lambda path: True) -> Found:
   """Sorted paths under the fixtures folder matching a glob ``pattern`` (and ``keep``), e.g. ``occ/sca_*.npz``."""
   root = fixtures_dir()
-  return Found(sorted(p for p in root.glob(pattern) if keep(p)), f"{root}/{pattern}")
+  return Found(sorted(p for p in root.glob(pattern) if keep(p)), f'{root}/{pattern}')
 
 
 def occ_fixtures(kind: str) -> Found:
   """All ``occ/<kind>_*.npz`` files."""
-  return find(f"occ/{kind}_*.npz")
+  return find(f'occ/{kind}_*.npz')
 
 
 def vggt_fixture_dirs(keep=lambda config: True) -> Found:
   """The ``vggt/*/`` folders that hold a ``config.json`` (whose parsed content passes ``keep``)."""
-  found = find("vggt/*/config.json", lambda p: keep(json.loads(p.read_text())))
+  found = find('vggt/*/config.json', lambda p: keep(json.loads(p.read_text())))
   return Found([p.parent for p in found], found.pattern)
 
 
 def vggt_aggregator_dirs() -> Found:
   """The ``vggt/*/`` fixtures of aggregators (config.json with ``aggregator_kwargs``; dpt_* hold DPT heads)."""
-  found = vggt_fixture_dirs(lambda config: "aggregator_kwargs" in config)
-  found.pattern += " with aggregator_kwargs"
+  found = vggt_fixture_dirs(lambda config: 'aggregator_kwargs' in config)
+  found.pattern += ' with aggregator_kwargs'
   return found
 
 
@@ -61,13 +61,13 @@ class MissingFixture:
   """The parameter a test gets when its fixtures are missing: any use of it, and the test itself, fail."""
 
   def __init__(self, pattern: str):
-    self.message = f"no upstream fixture found: expected {pattern} (set VGGT_OCC_FIXTURES to the fixtures folder)"
+    self.message = f'no upstream fixture found: expected {pattern} (set VGGT_OCC_FIXTURES to the fixtures folder)'
 
   def fail(self, *_):
     pytest.fail(self.message, pytrace=False)
 
   def __getattr__(self, name):
-    if name.startswith("__"):
+    if name.startswith('__'):
       raise AttributeError(name)
     self.fail()
 
@@ -77,7 +77,7 @@ class MissingFixture:
 def fixture_params(found: Found, ids=None):
   """pytest params, one per fixture found (ids: the path's stem, or ``ids(item)``); none found is a failing test."""
   if not found:
-    return [pytest.param(MissingFixture(found.pattern), id="MISSING")]
+    return [pytest.param(MissingFixture(found.pattern), id='MISSING')]
   name = ids or (lambda p: p.stem if p.is_file() else p.name)
   return [pytest.param(p, id=name(p)) for p in found]
 
@@ -85,6 +85,6 @@ def fixture_params(found: Found, ids=None):
 @pytest.fixture(autouse=True)
 def _fail_without_fixtures(request):
   """Fails a test parametrised over fixtures when none was found (a skip would let the suite pass unchecked)."""
-  for value in getattr(getattr(request.node, "callspec", None), "params", {}).values():
+  for value in getattr(getattr(request.node, 'callspec', None), 'params', {}).values():
     if isinstance(value, MissingFixture):
       pytest.fail(value.message, pytrace=False)

@@ -8,8 +8,8 @@ import subprocess
 import sys
 
 import pytest
-
 from conftest import REPO_ROOT, vggt_aggregator_dirs
+
 from vggt_occ_jax.data.synthetic import __main__ as synthetic_cli
 from vggt_occ_jax.viz import sample as sample_cli
 from weights_convert import convert, verify

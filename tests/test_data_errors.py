@@ -9,8 +9,8 @@ import shutil
 
 import numpy as np
 import pytest
-
 from test_data_synthetic import tiny_cfg
+
 from vggt_occ_jax.data import pipeline, surroundocc, synthetic
 
 
@@ -49,7 +49,7 @@ def _corrupt_file(path, how):
     with open(path, 'wb') as f:
       f.write(data[:len(data) // 2])
   elif how == 'gray':
-    import cv2  # pylint: disable=g-import-not-at-top
+    import cv2
     cv2.imwrite(path, np.zeros((8, 8), np.uint8))
 
 
@@ -106,7 +106,7 @@ def test_bad_sample_raises_naming_sample_and_file(broken, case):
   edit, pattern = CASES[case]
   edit(cfg, data)
   src = pipeline.make_source(cfg, 'train')
-  src[0]  # the other sample still loads  # pylint: disable=pointless-statement
+  src[0]  # the other sample still loads
   token = data['infos'][1]['token']
   with pytest.raises(surroundocc.SampleError, match=rf"^sample 1 \(token '{token}'\): .*{pattern}"):
     src[1]

@@ -10,8 +10,8 @@ import json
 import cv2
 import numpy as np
 import pytest
-
 from conftest import Found, find, fixture_params, fixtures_dir
+
 from vggt_occ_jax.config import AugmentConfig
 from vggt_occ_jax.data import augment, rig, surroundocc
 

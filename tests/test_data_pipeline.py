@@ -3,8 +3,8 @@
 import grain
 import numpy as np
 import pytest
-
 from test_data_synthetic import tiny_cfg
+
 from vggt_occ_jax.data import pipeline, synthetic
 
 

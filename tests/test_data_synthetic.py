@@ -97,8 +97,9 @@ def test_round_trip_labels_and_projections(dataset):
       occupied.append(np.mean(voxel > 0))
       agree.append(np.mean(voxel == label[v, u][ok]))
   # Surfaces lie in labelled voxels (misses: box corners cutting a voxel thinner than the half-voxel sampling
-  # step, sloped ground crossing a layer inside its column); the class is the voxel's unless another class shares the 2 m voxel (objects over ground, or a ground
-  # class boundary: a ground voxel takes the class under its centre).
+  # step, sloped ground crossing a layer inside its column); the class is the voxel's unless another class
+  # shares the 2 m voxel (objects over ground, or a ground class boundary: a ground voxel takes
+  # the class under its centre).
   assert np.min(occupied) > 0.98 and np.mean(occupied) > 0.995, occupied
   assert np.mean(agree) > 0.8, agree
 

@@ -20,9 +20,9 @@ import pytest
 REPO = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from configs import synthetic_tiny  # noqa: E402
 from vggt_occ_jax import config  # noqa: E402
 from vggt_occ_jax.train import eval_job  # noqa: E402
-from configs import synthetic_tiny  # noqa: E402  pylint: disable=wrong-import-position
 
 
 def tiny_config(tmp_path):

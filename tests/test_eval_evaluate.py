@@ -25,7 +25,7 @@ class TablePredictor(nnx.Module):
     coarse = fine[:, ::2, ::2, ::2]
     out = dict(logits=[coarse, fine])
     if return_gates:
-      out["gates"] = [jnp.full(coarse.shape[:-1] + (3,), 0.25)]
+      out['gates'] = [jnp.full(coarse.shape[:-1] + (3,), 0.25)]
     return out
 
 
@@ -56,7 +56,7 @@ def _hand_counts(pred, gt):
   return np.asarray(rows, np.int64)
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope='module')
 def setup():
   pred, gt = _data(np.random.default_rng(0))
   model = TablePredictor(pred)
@@ -68,21 +68,21 @@ def test_evaluate_counts_a_known_prediction(setup):
   pred, gt, model, step = setup
   res = ev.evaluate(model, _batches(gt, 2), eval_step=step, progress=False)
   counts = _hand_counts(pred, gt)
-  np.testing.assert_array_equal(np.asarray(res["counts"]), counts)
-  assert res["num_samples"] == NUM and res["num_frames"] == 1
+  np.testing.assert_array_equal(np.asarray(res['counts']), counts)
+  assert res['num_samples'] == NUM and res['num_frames'] == 1
   tp, g, p = counts[0]
-  np.testing.assert_allclose(res["iou"], tp / (g + p - tp), rtol=1e-6)  # float32 vs float64 division
+  np.testing.assert_allclose(res['iou'], tp / (g + p - tp), rtol=1e-6)  # float32 vs float64 division
   cls = counts[1:, 0] / (counts[1:, 1] + counts[1:, 2] - counts[1:, 0])
-  np.testing.assert_allclose(res["miou"], cls.mean(), rtol=1e-6)
+  np.testing.assert_allclose(res['miou'], cls.mean(), rtol=1e-6)
 
 
 def test_evaluate_flushes_int32_counts_and_stops_at_num_batches(setup, monkeypatch):
   pred, gt, model, step = setup
-  monkeypatch.setattr(ev, "INT32_MAX", 2 * int(np.prod(GRID)))  # forces a host flush every second batch
+  monkeypatch.setattr(ev, 'INT32_MAX', 2 * int(np.prod(GRID)))  # forces a host flush every second batch
   res = ev.evaluate(model, _batches(gt, 1), eval_step=step, progress=False)
-  np.testing.assert_array_equal(np.asarray(res["counts"]), _hand_counts(pred, gt))
+  np.testing.assert_array_equal(np.asarray(res['counts']), _hand_counts(pred, gt))
   res = ev.evaluate(model, _batches(gt, 1), num_batches=3, eval_step=step, progress=False)
-  np.testing.assert_array_equal(np.asarray(res["counts"]), _hand_counts(pred[:3], gt[:3]))
+  np.testing.assert_array_equal(np.asarray(res['counts']), _hand_counts(pred[:3], gt[:3]))
 
 
 def test_predict_fn_returns_per_scale_argmax_and_gates(setup):
@@ -90,5 +90,5 @@ def test_predict_fn_returns_per_scale_argmax_and_gates(setup):
   graphdef, states = ev.eval_graph_and_state(model)
   batch = next(_batches(gt, 2))
   out = ev.make_predict_fn(graphdef)(states, ev.model_inputs(batch))
-  np.testing.assert_array_equal(np.asarray(out["pred"][-1]), pred[:2])
-  assert out["pred"][0].shape == (2, 2, 2, 1) and out["gates"][0].shape == (2, 2, 2, 1, 3)
+  np.testing.assert_array_equal(np.asarray(out['pred'][-1]), pred[:2])
+  assert out['pred'][0].shape == (2, 2, 2, 1) and out['gates'][0].shape == (2, 2, 2, 1, 3)

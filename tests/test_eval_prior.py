@@ -36,18 +36,18 @@ def test_class_prior_is_cached_and_evaluated(tmp_path, monkeypatch):
 
   def fake_split_labels(data_cfg, split, **kw):
     calls.append(split)
-    return iter(_toy_labels() if split == "train" else [np.array([[[[3, 5]], [[7, 7]]]], np.uint8)])
+    return iter(_toy_labels() if split == 'train' else [np.array([[[[3, 5]], [[7, 7]]]], np.uint8)])
 
-  monkeypatch.setattr(prior, "split_labels", fake_split_labels)
-  cfg = dataclasses.replace(config.parse(synthetic_tiny.get_config()).data, root=str(tmp_path), train_info="t.pkl",
+  monkeypatch.setattr(prior, 'split_labels', fake_split_labels)
+  cfg = dataclasses.replace(config.parse(synthetic_tiny.get_config()).data, root=str(tmp_path), train_info='t.pkl',
                             grid_size=(2, 1, 2), pc_range=(0.0, 0.0, 0.0, 1.0, 1.0, 1.0))
   first = prior.class_prior(cfg, progress=False)
   second = prior.class_prior(cfg, progress=False)
-  assert calls == ["train"], "the second call must read the cache"
+  assert calls == ['train'], 'the second call must read the cache'
   np.testing.assert_array_equal(first, second)
   # val gt [[3,5],[7,7]] vs prior [[3,5],[0,7]]: occupied tp 3 / gt 4 / pred 3 -> IoU 3/4; classes 3 and 5
   # exact (1), class 7: tp 1, gt 2, pred 1 -> 1/2.
-  m = prior.prior_metrics(cfg, "val", progress=False)
-  np.testing.assert_allclose(m["iou"], 0.75)
-  per_class = np.asarray(m["per_class"], np.float64)
+  m = prior.prior_metrics(cfg, 'val', progress=False)
+  np.testing.assert_allclose(m['iou'], 0.75)
+  per_class = np.asarray(m['per_class'], np.float64)
   np.testing.assert_allclose(per_class[[2, 4, 6]], [1.0, 1.0, 0.5])

@@ -7,8 +7,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from conftest import fixtures_dir
+
 from vggt_occ_jax.geometry import cameras, jacobian, voxels
 
 HW = (900, 1600)
@@ -27,7 +27,7 @@ def _points(n=64, seed=0):
 
 def _camera(kind, dtype):
   eye = jnp.eye(4, dtype=dtype)
-  if kind == "pinhole":
+  if kind == 'pinhole':
     return cameras.PinholeCamera(jnp.asarray(K_NO_SKEW, dtype), eye, HW)
   return cameras.FisheyeCamera(jnp.asarray(K, dtype), eye, jnp.asarray(DIST, dtype), HW)
 
@@ -35,7 +35,7 @@ def _camera(kind, dtype):
 def _opencv(kind, pts):
   """(pixels [n,2], point Jacobian in pixels [n,2,3]) from OpenCV with rvec = tvec = 0."""
   zero = np.zeros(3)
-  if kind == "pinhole":
+  if kind == 'pinhole':
     pix, jac = cv2.projectPoints(pts, zero, zero, K_NO_SKEW, np.zeros(5))
     dpt = jac[:, 3:6]  # tvec columns
   else:
@@ -50,7 +50,7 @@ def _jac_and_projection(cam, pts):
   return jacobian.projection_jacobian(cam, pts, with_projection=True)
 
 
-@pytest.mark.parametrize("kind", ["pinhole", "fisheye"])
+@pytest.mark.parametrize('kind', ['pinhole', 'fisheye'])
 def test_against_opencv(kind):
   pts = _points()
   pix_ref, jac_ref = _opencv(kind, pts)
@@ -104,12 +104,12 @@ def test_batched_broadcasting():
 
 def test_real_rig_matches_surroundocc_lidar2img():
   """K @ lidar2cam of the real nuScenes rig reproduces SurroundOcc's lidar2img and the documented sanity point."""
-  rig = json.loads((fixtures_dir() / "occ" / "nuscenes_rig_demo.json").read_text())
-  names = rig["camera_order"]
-  ks = jnp.asarray([rig["cams"][c]["cam2img"] for c in names], jnp.float32)
-  ext = jnp.asarray([rig["cams"][c]["lidar2cam"] for c in names], jnp.float32)
+  rig = json.loads((fixtures_dir() / 'occ' / 'nuscenes_rig_demo.json').read_text())
+  names = rig['camera_order']
+  ks = jnp.asarray([rig['cams'][c]['cam2img'] for c in names], jnp.float32)
+  ext = jnp.asarray([rig['cams'][c]['lidar2cam'] for c in names], jnp.float32)
   cam = cameras.PinholeCamera(ks, ext, (900, 1600))
-  np.testing.assert_allclose(cam.lidar2img, np.asarray(rig["lidar2img_surroundocc"]), rtol=1e-5, atol=1e-3)
+  np.testing.assert_allclose(cam.lidar2img, np.asarray(rig['lidar2img_surroundocc']), rtol=1e-5, atol=1e-3)
   _, (uv, depth, valid) = _jac_and_projection(cam, jnp.asarray([[0.0, 10.0, 0.0]]))
   # Points [1, 3] against cameras [6]: outputs [6, ...].
   np.testing.assert_allclose(uv[0] * jnp.array([1600, 900]), [823.0, 473.9], atol=0.05)  # reference §6

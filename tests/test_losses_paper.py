@@ -86,7 +86,7 @@ def test_blocked_cumsum_equals_cumsum(n):
                              atol=1e-5)  # float32 sums in another order
 
 
-SHARDED_CUMSUM = '''
+SHARDED_CUMSUM = """
 import math, re, jax, jax.numpy as jnp
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from vggt_occ_jax.losses import blocked_cumsum
@@ -94,7 +94,7 @@ x = jax.ShapeDtypeStruct((17, 8192), jnp.float32, sharding=NamedSharding(Mesh(ja
 hlo = jax.jit(lambda x: blocked_cumsum(x, block=256)).lower(x).compile().as_text()
 windows = re.findall(r'reduce-window\\(.*window=\\{size=([0-9x]+)', hlo)
 print(max(math.prod(map(int, w.split('x'))) for w in windows))
-'''
+"""
 
 
 def test_blocked_cumsum_keeps_short_windows_when_sharded():

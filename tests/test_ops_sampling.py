@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import torch
-
 from conftest import fixture_params, occ_fixtures
+
 from vggt_occ_jax.ops import sampling
 
 
@@ -19,37 +19,37 @@ def _msda_value_and_grads(value, shapes, loc, attn, cot):
   return (out,) + jax.grad(f, argnums=(0, 1, 2))(value, loc, attn)
 
 
-KEYS = ("output", "grad_value", "grad_sampling_locations", "grad_attention_weights")
+KEYS = ('output', 'grad_value', 'grad_sampling_locations', 'grad_attention_weights')
 
 
 def _load(path):
   d = np.load(path)
-  shapes = tuple(tuple(int(x) for x in hw) for hw in d["spatial_shapes"])
+  shapes = tuple(tuple(int(x) for x in hw) for hw in d['spatial_shapes'])
   return d, shapes
 
 
-@pytest.mark.parametrize("path", fixture_params(occ_fixtures("msda")))
+@pytest.mark.parametrize('path', fixture_params(occ_fixtures('msda')))
 def test_msda_matches_mmcv_f32(path):
   d, shapes = _load(path)
   fn = jax.jit(_msda_value_and_grads, static_argnums=1)
-  got = fn(*(jnp.asarray(d[k]) for k in ("value",)), shapes,
-           *(jnp.asarray(d[k]) for k in ("sampling_locations", "attention_weights", "grad_output")))
+  got = fn(*(jnp.asarray(d[k]) for k in ('value',)), shapes,
+           *(jnp.asarray(d[k]) for k in ('sampling_locations', 'attention_weights', 'grad_output')))
   # Reference's suggested f32 tolerances (atol 5e-5 for the location gradient).
   for key, g in zip(KEYS, got):
-    atol = 5e-5 if key == "grad_sampling_locations" else 1e-5
+    atol = 5e-5 if key == 'grad_sampling_locations' else 1e-5
     np.testing.assert_allclose(np.asarray(g), d[key], rtol=1e-5, atol=atol, err_msg=key)
 
 
-@pytest.mark.parametrize("path", fixture_params(occ_fixtures("msda")))
+@pytest.mark.parametrize('path', fixture_params(occ_fixtures('msda')))
 def test_msda_matches_mmcv_f64(path):
   d, shapes = _load(path)
   with jax.enable_x64(True):
-    got = jax.jit(_msda_value_and_grads, static_argnums=1)(*(jnp.asarray(d[k], jnp.float64) for k in ("value",)), shapes,
-                                *(jnp.asarray(d[k], jnp.float64)
-                                  for k in ("sampling_locations", "attention_weights", "grad_output")))
+    value, locations, weights, grad_output = (jnp.asarray(d[k], jnp.float64) for k in (
+        'value', 'sampling_locations', 'attention_weights', 'grad_output'))
+    got = jax.jit(_msda_value_and_grads, static_argnums=1)(value, shapes, locations, weights, grad_output)
     for key, g in zip(KEYS, got):
       assert g.dtype == jnp.float64
-      np.testing.assert_allclose(np.asarray(g), d[key + "_f64"], rtol=1e-10, atol=1e-12, err_msg=key)  # f64
+      np.testing.assert_allclose(np.asarray(g), d[key + '_f64'], rtol=1e-10, atol=1e-12, err_msg=key)  # f64
 
 
 @functools.partial(jax.jit, static_argnums=())
@@ -68,7 +68,7 @@ def test_bilinear_matches_torch_grid_sample():
   cot = rng.normal(size=(b, 4, 5, c))
   ti = torch.tensor(image.transpose(0, 3, 1, 2), requires_grad=True)
   tl = torch.tensor(loc, requires_grad=True)
-  tout = torch.nn.functional.grid_sample(ti, 2 * tl - 1, mode="bilinear", padding_mode="zeros", align_corners=False)
+  tout = torch.nn.functional.grid_sample(ti, 2 * tl - 1, mode='bilinear', padding_mode='zeros', align_corners=False)
   (tout * torch.tensor(cot.transpose(0, 3, 1, 2))).sum().backward()
   with jax.enable_x64(True):
     out, gi, gl = _sample_and_grads(jnp.asarray(image), jnp.asarray(loc), jnp.asarray(cot))

@@ -79,7 +79,7 @@ def _adversarial_refs():
   return np.stack([np.zeros(3), [0.0, 0.0, 50.0], tiny, 2e-5 * fwd, border_u, border_v, 5 * fwd])
 
 
-@functools.partial(nnx.jit, static_argnames=("chunk",))
+@functools.partial(nnx.jit, static_argnames=('chunk',))
 def _loss_and_grads(layer, query, ref, feats, cam, chunk=None):
   def loss(layer, query, ref, feats):
     out, aux = layer(query, ref, feats, cam, query_chunk=chunk, return_aux=True)
@@ -128,7 +128,7 @@ def test_no_gradient_reaches_offsets_through_sigma_min():
   g_layer, g_query = nnx.jit(nnx.grad(bias_sum, argnums=(0, 1)))(layer, query)
   assert np.all(np.asarray(g_query) == 0)
   for path, leaf in nnx.to_flat_state(nnx.state(g_layer, nnx.Param)):
-    if "offset_mlp" in path:
+    if 'offset_mlp' in path:
       assert np.all(np.asarray(leaf[...]) == 0), path
   assert np.any(np.asarray(g_layer.bias_scale[...]) != 0)  # s itself does learn
 
@@ -145,7 +145,7 @@ def test_stage3_uniform_gates_equal_plain_average():
   out_on, aux = _forward(on, query, ref, feats, cam)
   out_off, _ = _forward(off, query, ref, feats, cam)
   np.testing.assert_allclose(out_on, out_off, rtol=1e-6, atol=1e-6)  # f32, same sums in another order
-  np.testing.assert_allclose(aux["gate"], 0.5 * aux["mask"], atol=1e-7)
+  np.testing.assert_allclose(aux['gate'], 0.5 * aux['mask'], atol=1e-7)
 
 
 def test_stage3_fusion_formula():
@@ -157,12 +157,12 @@ def test_stage3_fusion_formula():
     out, aux = _forward(layer, query, ref, feats, cam)
     # Per-camera samples v_n: the stage-3-off layer on a one-camera rig returns output_proj(v_n) + query.
     off = _layer((False, False, False), jnp.float64)
-    nnx.update(off, nnx.state(layer, nnx.Not(nnx.Any(nnx.PathContains("geo_mlp"), nnx.PathContains("gate_mlp")))))
+    nnx.update(off, nnx.state(layer, nnx.Not(nnx.Any(nnx.PathContains('geo_mlp'), nnx.PathContains('gate_mlp')))))
     singles = [_forward(off, query, ref, [f[:, n:n + 1] for f in feats], jax.tree.map(lambda x: x[:, n:n + 1], cam))[0]
                for n in range(len(YAWS))]
     w, b = layer.output_proj.kernel[...], layer.output_proj.bias[...]
     v = jnp.stack([(s - query - b) @ jnp.linalg.inv(w) for s in singles], 1)  # [1, N, Q, C]
-    m = aux["mask"][..., None]
+    m = aux['mask'][..., None]
     # The literal stage-3 MLPs: gamma_n = sigmoid(MLP_gate([f || MLP_geo(1000 flatten(J_n))])).
     jac = jnp.where(m[..., None], projection_jacobian(cam, ref[:, None]), 0).reshape(m.shape[:3] + (6,))
     f_n = jnp.broadcast_to(query[:, None], m.shape[:3] + (C,))
@@ -174,7 +174,7 @@ def test_stage3_fusion_formula():
 STAGES = [(False, False, False), (True, False, False), (False, True, True), (True, True, True)]
 
 
-@pytest.mark.parametrize("stages", STAGES, ids=lambda s: "s" + "".join(str(int(x)) for x in s))
+@pytest.mark.parametrize('stages', STAGES, ids=lambda s: 's' + ''.join(str(int(x)) for x in s))
 def test_adversarial_geometry_is_finite(stages):
   layer = _layer(stages)
   query, _, feats = _inputs(q=7)
@@ -186,7 +186,7 @@ def test_adversarial_geometry_is_finite(stages):
   assert np.isfinite(float(val)) and np.all(np.isfinite(np.asarray(out)))
   for leaf in jax.tree.leaves(grads):
     assert np.all(np.isfinite(np.asarray(leaf)))
-  unseen = ~np.asarray(aux["mask"]).any(1)[0]
+  unseen = ~np.asarray(aux['mask']).any(1)[0]
   assert unseen[:3].all()  # camera centre, straight up (depth 0), behind every camera
   # A query seen by no camera gets output_proj.bias + query exactly (SurroundOcc).
   np.testing.assert_allclose(out[0, unseen], query[0, unseen] + layer.output_proj.bias[...], rtol=1e-6, atol=1e-6)
@@ -228,13 +228,13 @@ def test_check_grads_float64():
     query, ref, feats = _inputs(jnp.float64, q=4, seed=3)
     cam = _rig(jnp.float64)
     layer = _layer((True, False, True), jnp.float64)
-    check_grads(jax.jit(lambda q, f: layer(q, ref, f, cam)), (query, feats), order=1, modes=("rev",), eps=1e-6,
+    check_grads(jax.jit(lambda q, f: layer(q, ref, f, cam)), (query, feats), order=1, modes=('rev',), eps=1e-6,
                 atol=1e-6, rtol=1e-6)
     layer = _layer((True, True, True), jnp.float64)
-    free = nnx.All(nnx.Param, nnx.Not(nnx.PathContains("offset_mlp")))
+    free = nnx.All(nnx.Param, nnx.Not(nnx.PathContains('offset_mlp')))
     graphdef, params, rest = nnx.split(layer, free, ...)
     check_grads(jax.jit(lambda p, f: nnx.merge(graphdef, p, rest)(query, ref, f, cam)), (params, feats), order=1,
-                modes=("rev",), eps=1e-6, atol=1e-6, rtol=1e-6)
+                modes=('rev',), eps=1e-6, atol=1e-6, rtol=1e-6)
 
 
 def test_fisheye_rig():
@@ -244,8 +244,8 @@ def test_fisheye_rig():
   cam = _rig(fisheye=True)
   val, _, grads, aux = _loss_and_grads(layer, query, ref, feats, cam)
   assert np.isfinite(float(val)) and all(np.all(np.isfinite(np.asarray(x))) for x in jax.tree.leaves(grads))
-  np.testing.assert_array_equal(aux["mask"], cam.project(ref[:, None])[2])
-  assert np.asarray(aux["mask"]).any()
+  np.testing.assert_array_equal(aux['mask'], cam.project(ref[:, None])[2])
+  assert np.asarray(aux['mask']).any()
   with jax.enable_x64(True):
     cam64 = jax.tree.map(lambda x: x.astype(jnp.float64), cam)
     bias, pts = _bias(layer, query, ref, cam)

@@ -12,8 +12,7 @@ import sys
 
 import numpy as np
 import pytest
-
-from test_train_toy import read_losses  # pylint: disable=g-import-not-at-top
+from test_train_toy import read_losses
 
 WORKER = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'test_train_toy.py')
 TIMEOUT = 300

@@ -98,7 +98,7 @@ def toy_task(frozen_encoder: bool = False) -> loop.Task:
 
 def read_losses(workdir: str) -> dict[int, float]:
   """step -> train loss from metrics.jsonl (the last record of a step wins: a resumed run rewrites some)."""
-  import json  # pylint: disable=g-import-not-at-top
+  import json
   out = {}
   with open(os.path.join(workdir, 'metrics.jsonl'), encoding='utf-8') as f:
     for line in f:
@@ -148,7 +148,7 @@ def worker(argv=None):
 
   result = loop.train(cfg, toy_task(), resume=True, progress=False, hooks=[kill])
   if args.out:  # every process joins the gather, process 0 writes
-    from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
+    from jax.experimental import multihost_utils
     params = multihost_utils.process_allgather(result['run'].state.params, tiled=True)
     if jax.process_index() == 0:
       np.savez(args.out, **{jax.tree_util.keystr(k): np.asarray(v)

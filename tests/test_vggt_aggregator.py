@@ -25,19 +25,19 @@ def _forward(model, images, layers=None):
 @functools.cache
 def _load_case(d):
   """(fixture dir, loaded model, images [B,S,H,W,3], reference npz, outputs of the full forward)."""
-  model = load_aggregator(d / "weights.safetensors", d / "config.json")
-  images = jnp.asarray(np.load(d / "inputs.npz")["images"].transpose(0, 1, 3, 4, 2))
+  model = load_aggregator(d / 'weights.safetensors', d / 'config.json')
+  images = jnp.asarray(np.load(d / 'inputs.npz')['images'].transpose(0, 1, 3, 4, 2))
   outs, psi = _forward(model, images)
-  return d, model, images, np.load(d / "outputs.npz"), ([np.asarray(o) for o in outs], psi)
+  return d, model, images, np.load(d / 'outputs.npz'), ([np.asarray(o) for o in outs], psi)
 
 
-@pytest.fixture(scope="module", params=fixture_params(vggt_aggregator_dirs()))
+@pytest.fixture(scope='module', params=fixture_params(vggt_aggregator_dirs()))
 def case(request):
   """Every aggregator fixture: the numeric checks."""
   return _load_case(request.param)
 
 
-@pytest.fixture(scope="module", params=fixture_params(vggt_aggregator_dirs()[:1]))
+@pytest.fixture(scope='module', params=fixture_params(vggt_aggregator_dirs()[:1]))
 def first_case(request):
   """One fixture (the first found) for the structural checks (layer picking, bf16, remat + grad)."""
   return _load_case(request.param)
@@ -45,40 +45,40 @@ def first_case(request):
 
 def test_outputs_match_reference(case):
   _, model, _, ref, (outs, psi) = case
-  names = sorted(k for k in ref.files if k.startswith("layer_"))
+  names = sorted(k for k in ref.files if k.startswith('layer_'))
   assert len(outs) == len(names) == model.cfg.depth
-  assert psi == int(ref["patch_start_idx"]) == 1 + model.cfg.num_register_tokens
+  assert psi == int(ref['patch_start_idx']) == 1 + model.cfg.num_register_tokens
   for name, out in zip(names, outs):
     assert out.shape == ref[name].shape
     np.testing.assert_allclose(out, ref[name], rtol=0, atol=ATOL, err_msg=name)
 
 
-@pytest.mark.parametrize("path", fixture_params(find("vggt/*/debug.npz")))
+@pytest.mark.parametrize('path', fixture_params(find('vggt/*/debug.npz')))
 def test_debug_fixtures_exist(path):
   """The official intermediates (debug.npz) that test_dino_intermediates_match_debug compares against."""
-  assert "rope_pos" in np.load(path).files
+  assert 'rope_pos' in np.load(path).files
 
 
 def test_dino_intermediates_match_debug(case):
   """Per fixture that has a debug.npz (test_debug_fixtures_exist fails when none has)."""
   d, model, images, _, _ = case
-  if not (d / "debug.npz").exists():
-    pytest.skip(f"{d.name} has no debug.npz")
-  dbg = np.load(d / "debug.npz")
+  if not (d / 'debug.npz').exists():
+    pytest.skip(f'{d.name} has no debug.npz')
+  dbg = np.load(d / 'debug.npz')
   b, s, h, w, _ = images.shape
   vit = model.patch_embed
   tokens, _ = nnx.jit(lambda v, x: v(x))(vit, normalize_images(images).reshape(b * s, h, w, 3))
   r = vit.num_register_tokens
   # intermediate tokens are O(1-10): same float32 tolerance as the outputs.
-  np.testing.assert_allclose(np.asarray(tokens[:, 1 + r:]), dbg["dino_x_norm_patchtokens"], rtol=0, atol=ATOL)
-  if "dino_x_norm_clstoken" in dbg.files:
-    np.testing.assert_allclose(np.asarray(tokens[:, 0]), dbg["dino_x_norm_clstoken"], rtol=0, atol=ATOL)
-    np.testing.assert_allclose(np.asarray(tokens[:, 1:1 + r]), dbg["dino_x_norm_regtokens"], rtol=0, atol=ATOL)
+  np.testing.assert_allclose(np.asarray(tokens[:, 1 + r:]), dbg['dino_x_norm_patchtokens'], rtol=0, atol=ATOL)
+  if 'dino_x_norm_clstoken' in dbg.files:
+    np.testing.assert_allclose(np.asarray(tokens[:, 0]), dbg['dino_x_norm_clstoken'], rtol=0, atol=ATOL)
+    np.testing.assert_allclose(np.asarray(tokens[:, 1:1 + r]), dbg['dino_x_norm_regtokens'], rtol=0, atol=ATOL)
 
 
 def test_layer_selection_with_remat(first_case):
   d, _, images, _, (outs, _) = first_case
-  model = load_aggregator(d / "weights.safetensors", d / "config.json", remat=True)
+  model = load_aggregator(d / 'weights.safetensors', d / 'config.json', remat=True)
   picked, _ = _forward(model, images, (-1, 0, -1))
   # remat only changes what the backward pass stores; the forward may fuse differently (fp32 ulps).
   for got, want in zip(picked, (outs[-1], outs[0], outs[-1])):
@@ -87,10 +87,10 @@ def test_layer_selection_with_remat(first_case):
 
 def test_bfloat16_forward_close(first_case):
   d, _, images, ref, _ = first_case
-  model = load_aggregator(d / "weights.safetensors", d / "config.json", dtype=jnp.bfloat16)
+  model = load_aggregator(d / 'weights.safetensors', d / 'config.json', dtype=jnp.bfloat16)
   outs, _ = _forward(model, images, (-1,))
   assert outs[0].dtype == jnp.bfloat16
-  last = sorted(k for k in ref.files if k.startswith("layer_"))[-1]
+  last = sorted(k for k in ref.files if k.startswith('layer_'))[-1]
   err = np.abs(np.asarray(outs[0], np.float32) - ref[last])
   # bf16 keeps 8 mantissa bits: per-op relative error ~4e-3 on O(1) LayerNorm-scaled tokens (|max| ~4).
   assert err.mean() < 0.05 and err.max() < 0.5, (err.mean(), err.max())
@@ -98,9 +98,9 @@ def test_bfloat16_forward_close(first_case):
 
 def test_remat_gradients_finite_and_truncated(first_case):
   d, _, images, _, _ = first_case
-  model = load_aggregator(d / "weights.safetensors", d / "config.json", remat=True)
+  model = load_aggregator(d / 'weights.safetensors', d / 'config.json', remat=True)
   loss = lambda m: jnp.sum(jnp.sin(m(images, (0,))[0][0]))
-  blocks = nnx.Any(nnx.PathContains("frame_blocks"), nnx.PathContains("global_blocks"))
+  blocks = nnx.Any(nnx.PathContains('frame_blocks'), nnx.PathContains('global_blocks'))
   grads = nnx.jit(nnx.grad(loss, argnums=nnx.DiffState(0, blocks)))(model)  # the scanned, remat'ed chains
   assert all(np.all(np.isfinite(np.asarray(g))) for g in jax.tree.leaves(grads))
   # layer 0 needs frame/global block 0 only: the later blocks are not run and get exactly zero gradient.

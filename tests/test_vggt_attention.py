@@ -1,10 +1,10 @@
 """Numerics of every attention implementation against the fp32 reference."""
 
 import jax
-from jax.test_util import check_grads
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from jax.test_util import check_grads
 
 from vggt_occ_jax.models.vggt import attention as attn
 
@@ -18,20 +18,20 @@ def _qkv(shape, seed=0):
 
 
 def _torch_sdpa(q, k, v):
-  torch = pytest.importorskip("torch")
+  torch = pytest.importorskip('torch')
   t = [torch.from_numpy(np.asarray(x)).permute(0, 2, 1, 3) for x in (q, k, v)]
   return torch.nn.functional.scaled_dot_product_attention(*t).permute(0, 2, 1, 3).numpy()
 
 
-@pytest.mark.parametrize("shape", SHAPES, ids=str)
+@pytest.mark.parametrize('shape', SHAPES, ids=str)
 def test_reference_matches_torch_sdpa(shape):
   q, k, v = _qkv(shape)
   # fp32 rounding of logits up to ~30 (scale-2 inputs, hd 64) through exp: ~1e-5 on outputs of ~4.
   np.testing.assert_allclose(attn.attention_reference(q, k, v), _torch_sdpa(q, k, v), atol=3e-5)
 
 
-@pytest.mark.parametrize("block", [None, 8, 24, 1000])
-@pytest.mark.parametrize("shape", SHAPES, ids=str)
+@pytest.mark.parametrize('block', [None, 8, 24, 1000])
+@pytest.mark.parametrize('shape', SHAPES, ids=str)
 def test_chunked_fp32(shape, block):
   q, k, v = _qkv(shape)
   out = jax.jit(lambda a, b, c: attn.attention_chunked(a, b, c, block=block))(q, k, v)
@@ -40,7 +40,7 @@ def test_chunked_fp32(shape, block):
   np.testing.assert_allclose(out, attn.attention_reference(q, k, v), atol=3e-5)
 
 
-@pytest.mark.parametrize("impl", ["reference", "chunked", "auto"])
+@pytest.mark.parametrize('impl', ['reference', 'chunked', 'auto'])
 def test_bf16(impl):
   q, k, v = _qkv((2, 50, 2, 32), seed=1)
   qb, kb, vb = (x.astype(jnp.bfloat16) for x in (q, k, v))
@@ -62,22 +62,22 @@ def test_query_block_is_balanced_and_bounded():
 def test_unknown_impl():
   q, k, v = _qkv((1, 4, 1, 8))
   with pytest.raises(ValueError):
-    attn.attention(q, k, v, impl="nope")
+    attn.attention(q, k, v, impl='nope')
 
 
 def test_implementation_context_sets_default():
   q, k, v = _qkv((1, 16, 2, 8))
-  with attn.implementation("nope"):
+  with attn.implementation('nope'):
     with pytest.raises(ValueError):
       attn.attention(q, k, v)
-  with attn.implementation("reference"):
+  with attn.implementation('reference'):
     hlo = jax.jit(attn.attention).lower(q, k, v).as_text()
-  assert "while" not in hlo  # the reference has no query-block loop
-  assert "while" in jax.jit(lambda a, b, c: attn.attention_chunked(a, b, c, block=8)).lower(q, k, v).as_text()
+  assert 'while' not in hlo  # the reference has no query-block loop
+  assert 'while' in jax.jit(lambda a, b, c: attn.attention_chunked(a, b, c, block=8)).lower(q, k, v).as_text()
 
 
-@pytest.mark.parametrize("block", [8, 1000])
-@pytest.mark.parametrize("shape", SHAPES[:2], ids=str)
+@pytest.mark.parametrize('block', [8, 1000])
+@pytest.mark.parametrize('shape', SHAPES[:2], ids=str)
 def test_chunked_gradients_match_reference(shape, block):
   q, k, v = _qkv(shape, seed=2)
   w = jax.random.normal(jax.random.key(3), shape)
@@ -95,4 +95,4 @@ def test_chunked_check_grads_float64():
     f = lambda a, b, c: attn.attention_chunked(a, b, c, block=8)
     assert f(q, k, v).dtype == jnp.float64
     # float64 end to end (the VJP's probabilities too): finite differences agree to ~1e-7.
-    check_grads(f, (q, k, v), order=1, modes=("rev",), atol=1e-6, rtol=1e-6)
+    check_grads(f, (q, k, v), order=1, modes=('rev',), atol=1e-6, rtol=1e-6)

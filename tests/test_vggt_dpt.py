@@ -6,19 +6,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from conftest import Found, fixture_params, vggt_fixture_dirs
 from flax import nnx
 
-from conftest import Found, fixture_params, vggt_fixture_dirs
 from vggt_occ_jax.models.vggt import dpt
 from vggt_occ_jax.models.vggt.params import load_from_torch
 
-
-_DPT_DIRS = vggt_fixture_dirs(lambda config: "heads" in config)
-_DPT_DIRS.pattern += " with heads"
+_DPT_DIRS = vggt_fixture_dirs(lambda config: 'heads' in config)
+_DPT_DIRS.pattern += ' with heads'
 
 
 def _dpt_cases() -> Found:
-  cases = [(d, name) for d in _DPT_DIRS for name in json.loads((d / "config.json").read_text())["heads"]]
+  cases = [(d, name) for d in _DPT_DIRS for name in json.loads((d / 'config.json').read_text())['heads']]
   return Found(cases, _DPT_DIRS.pattern)
 
 
@@ -27,37 +26,37 @@ CASES = _dpt_cases()
 
 def _build(d, name, dtype=jnp.float32):
   """The head with the fixture's weights (built abstractly: eager random init would compile ~40 kernels)."""
-  kw = dict(json.loads((d / "config.json").read_text())["heads"][name])
-  head = nnx.eval_shape(lambda: dpt.DPTHead(kw.pop("dim_in"), **kw, dtype=dtype, rngs=nnx.Rngs(0)))
-  return load_from_torch(head, d / "weights.safetensors", name + ".")
+  kw = dict(json.loads((d / 'config.json').read_text())['heads'][name])
+  head = nnx.eval_shape(lambda: dpt.DPTHead(kw.pop('dim_in'), **kw, dtype=dtype, rngs=nnx.Rngs(0)))
+  return load_from_torch(head, d / 'weights.safetensors', name + '.')
 
 
 def _inputs(d):
-  z = np.load(d / "inputs.npz")
-  tokens = [jnp.asarray(z[k]) for k in sorted(z) if k.startswith("tokens_")]
-  return tokens, tuple(z["images"].shape[-2:]), int(z["patch_start_idx"])
+  z = np.load(d / 'inputs.npz')
+  tokens = [jnp.asarray(z[k]) for k in sorted(z) if k.startswith('tokens_')]
+  return tokens, tuple(z['images'].shape[-2:]), int(z['patch_start_idx'])
 
 
-@pytest.mark.parametrize("case", fixture_params(CASES, ids=lambda c: f"{c[0].name}-{c[1]}"))
+@pytest.mark.parametrize('case', fixture_params(CASES, ids=lambda c: f'{c[0].name}-{c[1]}'))
 def test_dpt_head_matches_fixture(case):
   d, name = case
   head = _build(d, name)
   tokens, hw, psi = _inputs(d)
   out = nnx.jit(lambda m, t: m(t, hw, psi))(head, tokens)
-  ref = np.load(d / "outputs.npz")
-  key = name.replace(".", "_")
+  ref = np.load(d / 'outputs.npz')
+  key = name.replace('.', '_')
   if head.feature_only:
-    got = {"features": np.asarray(out).transpose(0, 1, 4, 2, 3)}  # ours [B,S,H,W,F], torch [B,S,F,H,W]
+    got = {'features': np.asarray(out).transpose(0, 1, 4, 2, 3)}  # ours [B,S,H,W,F], torch [B,S,F,H,W]
   else:
-    got = {"preds": np.asarray(out[0]), "conf": np.asarray(out[1])}
+    got = {'preds': np.asarray(out[0]), 'conf': np.asarray(out[1])}
   for k, v in got.items():
-    want = ref[f"{key}__{k}"]
+    want = ref[f'{key}__{k}']
     assert v.shape == want.shape, k
     # issue 2: fp32 port within 2e-5 (the reference's float64 check sits at ~4e-7 relative).
-    np.testing.assert_allclose(v, want, atol=2e-5, rtol=1e-5, err_msg=f"{name} {k}")
+    np.testing.assert_allclose(v, want, atol=2e-5, rtol=1e-5, err_msg=f'{name} {k}')
 
 
-@pytest.mark.parametrize("d", fixture_params(_DPT_DIRS))
+@pytest.mark.parametrize('d', fixture_params(_DPT_DIRS))
 def test_token_indexing_and_pyramid_shapes(d):
   """Full list or {layer: tokens} dict select the same arrays; a short list is an error; pyramid shapes."""
   name = next(n for dd, n in CASES if dd == d)
@@ -86,17 +85,17 @@ def test_pyramid_shapes_paper_size():
   assert all(o.shape[-1] == 256 for o in out)
 
 
-@pytest.mark.parametrize("src,dst", [((5, 3), (10, 6)), ((7, 4), (70, 42)), ((3, 5), (3, 9)), ((1, 4), (2, 8))])
+@pytest.mark.parametrize('src,dst', [((5, 3), (10, 6)), ((7, 4), (70, 42)), ((3, 5), (3, 9)), ((1, 4), (2, 8))])
 def test_bilinear_align_corners_matches_torch(src, dst):
-  torch = pytest.importorskip("torch")
+  torch = pytest.importorskip('torch')
   x = np.random.default_rng(0).normal(size=(2, *src, 3)).astype(np.float32)
-  want = torch.nn.functional.interpolate(torch.from_numpy(x).permute(0, 3, 1, 2), size=dst, mode="bilinear",
+  want = torch.nn.functional.interpolate(torch.from_numpy(x).permute(0, 3, 1, 2), size=dst, mode='bilinear',
                                          align_corners=True).permute(0, 2, 3, 1).numpy()
   # Same taps and the same (width, then height) order as torch: fp32 rounding only.
   np.testing.assert_allclose(dpt.resize_bilinear_align_corners(jnp.asarray(x), dst), want, atol=1e-6)
 
 
-@pytest.mark.parametrize("case", fixture_params(CASES[:1], ids=lambda c: f"{c[0].name}-{c[1]}"))
+@pytest.mark.parametrize('case', fixture_params(CASES[:1], ids=lambda c: f'{c[0].name}-{c[1]}'))
 def test_bf16_close_to_fp32(case):
   d, name = case
   tokens, hw, psi = _inputs(d)
@@ -111,15 +110,16 @@ def test_bf16_close_to_fp32(case):
 def test_full_vggt_dpt_keys_map_abstractly():
   """Every point/depth/track DPT key of VGGT-1B maps strictly at full size; param counts equal the reference."""
   from conftest import fixtures_dir
+
   from vggt_occ_jax.models.vggt import dpt_keys, keymap
   from vggt_occ_jax.models.vggt import params as core
 
-  full = json.loads((fixtures_dir() / "vggt" / "full_vggt_keys.json").read_text())
-  counts = {"point_head": 32_654_628, "depth_head": 32_654_562, "track_head.feature_extractor": 22_834_048}
+  full = json.loads((fixtures_dir() / 'vggt' / 'full_vggt_keys.json').read_text())
+  counts = {'point_head': 32_654_628, 'depth_head': 32_654_562, 'track_head.feature_extractor': 22_834_048}
   for prefix in dpt_keys.VGGT_PREFIXES:
     name = prefix[:-1]
     head = nnx.eval_shape(lambda: dpt.DPTHead(2048, **core.HEADS[name], rngs=nnx.Rngs(0)))
     shapes = core.param_shapes(head)
-    keys = {k["key"]: k["shape"] for k in full["keys"] if k["key"].startswith(prefix)}
+    keys = {k['key']: k['shape'] for k in full['keys'] if k['key'].startswith(prefix)}
     keymap.apply_rules(keys, dpt_keys.dpt_rules(prefix), shapes, shapes_only=True)
     assert sum(int(np.prod(s)) for s in shapes.values()) == counts[name]

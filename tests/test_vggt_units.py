@@ -14,61 +14,61 @@ from vggt_occ_jax.models.vggt import layers, rope
 from vggt_occ_jax.models.vggt.aggregator import Aggregator, AggregatorConfig
 from vggt_occ_jax.models.vggt.pos_embed import interpolate_pos_embed
 
-UNIT = fixtures_dir() / "vggt" / "unit"
+UNIT = fixtures_dir() / 'vggt' / 'unit'
 
 
 
 TINY = AggregatorConfig(img_size=42, embed_dim=32, depth=2, num_heads=4, num_register_tokens=2,
-                        patch_embed="custom", dino_depth=1, dino_num_heads=2)
+                        patch_embed='custom', dino_depth=1, dino_num_heads=2)
 
 
 def _interp_cases():
-  path = UNIT / "pos_embed_interp.npz"
+  path = UNIT / 'pos_embed_interp.npz'
   if not path.exists():
     return fixture_params(Found([], str(path)))
-  cases = json.loads(bytes(np.load(path)["cases_json"]).decode())
+  cases = json.loads(bytes(np.load(path)['cases_json']).decode())
   return [pytest.param(c, id=f"case{c['case']:02d}_{c['out_grid'][0]}x{c['out_grid'][1]}") for c in cases]
 
 
-@pytest.mark.parametrize("case", _interp_cases())
+@pytest.mark.parametrize('case', _interp_cases())
 def test_pos_embed_interpolation_matches_torch(case):
-  data = np.load(UNIT / "pos_embed_interp.npz")
-  i = case["case"]
-  out = interpolate_pos_embed(jnp.asarray(data[f"case_{i:02d}_pos_embed"]), tuple(case["out_grid"]),
-                              (case["H"], case["W"]))
-  want = data[f"case_{i:02d}_out"]
+  data = np.load(UNIT / 'pos_embed_interp.npz')
+  i = case['case']
+  out = interpolate_pos_embed(jnp.asarray(data[f'case_{i:02d}_pos_embed']), tuple(case['out_grid']),
+                              (case['H'], case['W']))
+  want = data[f'case_{i:02d}_out']
   assert out.shape == want.shape
   # fp32 resampling of O(1) values: torch and XLA sum the 4-16 taps in different orders (reference: <= 2.2e-6).
   np.testing.assert_allclose(np.asarray(out), want, rtol=0, atol=5e-6)
-  if case["identity_shortcut"]:
-    np.testing.assert_array_equal(np.asarray(out), data[f"case_{i:02d}_pos_embed"])
+  if case['identity_shortcut']:
+    np.testing.assert_array_equal(np.asarray(out), data[f'case_{i:02d}_pos_embed'])
 
 
 def _rope_cases():
-  path = UNIT / "rope.npz"
+  path = UNIT / 'rope.npz'
   if not path.exists():
     return fixture_params(Found([], str(path)))
-  n = len([k for k in np.load(path).files if k.endswith("_out")])
-  return [pytest.param(i, id=f"rope{i}") for i in range(n)]
+  n = len([k for k in np.load(path).files if k.endswith('_out')])
+  return [pytest.param(i, id=f'rope{i}') for i in range(n)]
 
 
-@pytest.mark.parametrize("i", _rope_cases())
+@pytest.mark.parametrize('i', _rope_cases())
 def test_rope_matches_torch(i):
-  data = np.load(UNIT / "rope.npz")
-  x = data[f"case_{i}_x"].transpose(0, 2, 1, 3)  # torch [B, heads, N, hd] -> [B, N, heads, hd]
-  cos, sin = rope.rope_tables(data[f"case_{i}_pos"], x.shape[-1], 100.0)
+  data = np.load(UNIT / 'rope.npz')
+  x = data[f'case_{i}_x'].transpose(0, 2, 1, 3)  # torch [B, heads, N, hd] -> [B, N, heads, hd]
+  cos, sin = rope.rope_tables(data[f'case_{i}_pos'], x.shape[-1], 100.0)
   out = np.asarray(rope.apply_rope(jnp.asarray(x), cos, sin)).transpose(0, 2, 1, 3)
   # fp32 cos/sin of angles up to ~50 rad: ulp-level differences between libm and XLA.
-  np.testing.assert_allclose(out, data[f"case_{i}_out"], rtol=0, atol=1e-5)
+  np.testing.assert_allclose(out, data[f'case_{i}_out'], rtol=0, atol=1e-5)
 
 
-@pytest.mark.parametrize("fixture", fixture_params(find("vggt/*/debug.npz", lambda p: "rope_pos" in np.load(p).files)))
+@pytest.mark.parametrize('fixture', fixture_params(find('vggt/*/debug.npz', lambda p: 'rope_pos' in np.load(p).files)))
 def test_rope_positions_match_fixture(fixture):
   """Every aggregator fixture whose debug.npz holds the official rope positions."""
   fixture = fixture.parent
-  cfg = AggregatorConfig.from_json(fixture / "config.json")
-  want = np.load(fixture / "debug.npz")["rope_pos"]
-  images_shape = np.load(fixture / "inputs.npz")["images"].shape
+  cfg = AggregatorConfig.from_json(fixture / 'config.json')
+  want = np.load(fixture / 'debug.npz')['rope_pos']
+  images_shape = np.load(fixture / 'inputs.npz')['images'].shape
   grid = (images_shape[-2] // cfg.patch_size, images_shape[-1] // cfg.patch_size)
   pos = rope.token_positions(grid, cfg.patch_start_idx)
   np.testing.assert_array_equal(np.broadcast_to(pos, want.shape), want)
@@ -106,26 +106,26 @@ def test_mlp_gelu_is_exact_erf():
 
 
 def test_config_presets_and_validation():
-  full = json.loads((fixtures_dir() / "vggt" / "full_vggt_keys.json").read_text())
-  shapes = {k["key"]: k["shape"] for k in full["keys"]}
+  full = json.loads((fixtures_dir() / 'vggt' / 'full_vggt_keys.json').read_text())
+  shapes = {k['key']: k['shape'] for k in full['keys']}
   assert AggregatorConfig.from_shapes(shapes) == AggregatorConfig.vggt_1b()
-  cfg = AggregatorConfig(embed_dim=384, depth=8, num_heads=6, patch_embed="dinov2_vits14_reg")
+  cfg = AggregatorConfig(embed_dim=384, depth=8, num_heads=6, patch_embed='dinov2_vits14_reg')
   assert (cfg.dino_depth, cfg.dino_num_heads, cfg.patch_start_idx) == (12, 6, 5)
   assert AggregatorConfig.from_dict(cfg.to_dict()) == cfg
-  with pytest.raises(ValueError, match="aa_block_size"):
+  with pytest.raises(ValueError, match='aa_block_size'):
     AggregatorConfig(depth=24, aa_block_size=5)
-  with pytest.raises(ValueError, match="dino_depth"):
-    AggregatorConfig(patch_embed="conv")
+  with pytest.raises(ValueError, match='dino_depth'):
+    AggregatorConfig(patch_embed='conv')
 
 
-@pytest.mark.parametrize("fixture", fixture_params(vggt_aggregator_dirs()))
+@pytest.mark.parametrize('fixture', fixture_params(vggt_aggregator_dirs()))
 def test_config_from_fixture_json(fixture):
-  meta = json.loads((fixture / "config.json").read_text())
-  cfg = AggregatorConfig.from_json(fixture / "config.json")
-  kw = meta["aggregator_kwargs"]
+  meta = json.loads((fixture / 'config.json').read_text())
+  cfg = AggregatorConfig.from_json(fixture / 'config.json')
+  kw = meta['aggregator_kwargs']
   assert (cfg.embed_dim, cfg.depth, cfg.num_heads, cfg.aa_block_size) == (
-    kw["embed_dim"], kw["depth"], kw["num_heads"], kw["aa_block_size"])
-  assert cfg.dino_depth == meta["patch_embed_kwargs"]["depth"]
+    kw['embed_dim'], kw['depth'], kw['num_heads'], kw['aa_block_size'])
+  assert cfg.dino_depth == meta['patch_embed_kwargs']['depth']
 
 
 def test_block_gradients_float64():
@@ -145,7 +145,7 @@ def test_block_gradients_float64():
       return nnx.merge(graphdef, params)(x, tables)
 
     # attention.attention keeps its logits/softmax in float32 even for float64 inputs: ~1e-5 relative.
-    check_grads(f, (params, x), order=1, modes=("rev",), atol=5e-5, rtol=5e-5)
+    check_grads(f, (params, x), order=1, modes=('rev',), atol=5e-5, rtol=5e-5)
 
 
 def test_linear_accumulates_in_float32():
@@ -160,4 +160,4 @@ def test_linear_accumulates_in_float32():
   want = r(x) @ r(lin.kernel[...]) + r(lin.bias[...])
   np.testing.assert_allclose(np.asarray(out, np.float64), want, rtol=8e-3, atol=1e-2)  # one bf16 rounding of out
   hlo = jax.jit(lambda x: lin(x)).lower(x).as_text()
-  assert "tensor<5x64xbf16>, tensor<64x8xbf16>) -> tensor<5x8xf32>" in hlo, hlo
+  assert 'tensor<5x64xbf16>, tensor<64x8xbf16>) -> tensor<5x8xf32>' in hlo, hlo

@@ -36,7 +36,7 @@ def run(main: Callable[[], int | None], *, prog: str, verbose: bool) -> int:
 def absl_main(main: Callable[[list[str]], None]) -> Callable[[list[str]], None]:
   """An absl main whose user errors end the program with `report` and status 2 (traceback with --verbosity=1)."""
   def wrapped(argv):
-    from absl import flags  # pylint: disable=g-import-not-at-top
+    from absl import flags
     status = run(lambda: main(argv), prog=os.path.basename(argv[0]), verbose=flags.FLAGS.verbosity >= 1)
     if status:
       sys.exit(status)

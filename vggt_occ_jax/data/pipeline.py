@@ -16,8 +16,8 @@ process_index::process_count of the sampled order (multi-host data parallelism).
 
 import os
 
-from absl import flags
 import grain
+from absl import flags
 
 from vggt_occ_jax.data import augment, surroundocc
 
@@ -63,10 +63,10 @@ def make_loader(data_cfg, split: str, *, seed: int, shuffle: bool, num_epochs=No
   data.num_workers. drop_remainder: default True for 'train'. num_epochs None = endless.
   """
   if data_cfg.kind == 'synthetic':
-    from vggt_occ_jax.data import synthetic  # pylint: disable=g-import-not-at-top
+    from vggt_occ_jax.data import synthetic
     synthetic.ensure_dataset(data_cfg)
   if process_index is None or process_count is None:
-    import jax  # pylint: disable=g-import-not-at-top
+    import jax
     process_index, process_count = jax.process_index(), jax.process_count()
   if data_cfg.batch_size % process_count:
     raise ValueError(f'batch_size {data_cfg.batch_size} is not divisible by {process_count} processes')

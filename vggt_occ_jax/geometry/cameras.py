@@ -46,7 +46,7 @@ class _Camera:
   def _extra_dims(self, points: jax.Array) -> int:
     extra = points.ndim - 1 - len(self.batch_shape)
     if extra < 0:
-      raise ValueError(f"points {points.shape} need at least the camera batch dims {self.batch_shape}")
+      raise ValueError(f'points {points.shape} need at least the camera batch dims {self.batch_shape}')
     return extra
 
   def to_camera(self, points: jax.Array) -> jax.Array:

@@ -24,5 +24,5 @@ def index_to_center(index: jax.Array, grid_size: Sequence[int], pc_range: Sequen
 
 def voxel_centers(grid_size: Sequence[int], pc_range: Sequence[float]) -> jax.Array:
   """[X, Y, Z, 3] float32 centres of every voxel, indexed [i, j, k]."""
-  idx = jnp.stack(jnp.meshgrid(*(jnp.arange(n) for n in grid_size), indexing="ij"), axis=-1)
+  idx = jnp.stack(jnp.meshgrid(*(jnp.arange(n) for n in grid_size), indexing='ij'), axis=-1)
   return index_to_center(idx, grid_size, pc_range)

@@ -61,7 +61,7 @@ def _gather_weighted(table: jax.Array, rows: jax.Array, weights: jax.Array, taps
 
   @jax.checkpoint
   def contribution(r, w):
-    gathered = table.at[r].get(mode="promise_in_bounds")  # rows are in range by construction
+    gathered = table.at[r].get(mode='promise_in_bounds')  # rows are in range by construction
     return jnp.sum(w[..., None] * gathered.astype(acc), axis=-2)
 
   def body(total, xs):
@@ -90,7 +90,7 @@ def ms_deform_sample(value: jax.Array, spatial_shapes: Sequence[tuple[int, int]]
   shapes = tuple((int(h), int(w)) for h, w in spatial_shapes)
   num_levels = len(shapes)
   if locations.shape[3] != num_levels or sum(h * w for h, w in shapes) != s:
-    raise ValueError(f"spatial_shapes {shapes} do not match value {value.shape} / locations {locations.shape}")
+    raise ValueError(f'spatial_shapes {shapes} do not match value {value.shape} / locations {locations.shape}')
   starts, offset = [], 0
   for h, w in shapes:
     starts.append(offset)

@@ -5,7 +5,8 @@ yields), accumulates `metrics.confusion_counts` on device, and returns the Surro
 `make_predict_fn` is the same forward pass returning the predictions (and the fusion gates) for pictures.
 """
 
-from typing import Any, Callable, Iterable
+from collections.abc import Callable, Iterable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -19,7 +20,7 @@ NUM_CAMERAS = 6
 NUM_CLASSES = metrics_lib.NUM_CLASSES
 IGNORE = metrics_lib.IGNORE
 INT32_MAX = 2**31 - 1
-MODEL_KEYS = ("images", "intrinsics", "lidar2cam")
+MODEL_KEYS = ('images', 'intrinsics', 'lidar2cam')
 
 
 def eval_graph_and_state(model_or_state) -> tuple[nnx.GraphDef, tuple]:
@@ -46,8 +47,8 @@ def model_inputs(batch: dict) -> dict:
 
 def _forward(graphdef, states, inputs, return_gates):
   model = nnx.merge(graphdef, *states)
-  images = inputs["images"].astype(jnp.float32) / 255.0
-  return model(images, inputs["intrinsics"], inputs["lidar2cam"], return_gates=return_gates)
+  images = inputs['images'].astype(jnp.float32) / 255.0
+  return model(images, inputs['intrinsics'], inputs['lidar2cam'], return_gates=return_gates)
 
 
 def make_predict_fn(graphdef: nnx.GraphDef, *, return_gates: bool = True) -> Callable:
@@ -59,9 +60,9 @@ def make_predict_fn(graphdef: nnx.GraphDef, *, return_gates: bool = True) -> Cal
   @jax.jit
   def predict(states, inputs):
     out = _forward(graphdef, states, inputs, return_gates)
-    res = dict(pred=[jnp.argmax(l, axis=-1).astype(jnp.int32) for l in out["logits"]])
+    res = dict(pred=[jnp.argmax(l, axis=-1).astype(jnp.int32) for l in out['logits']])
     if return_gates:
-      res["gates"] = out["gates"]
+      res['gates'] = out['gates']
     return res
 
   return predict
@@ -74,7 +75,7 @@ def make_eval_step(graphdef: nnx.GraphDef) -> Callable:
   """
 
   def step(states, counts, inputs, occ):
-    logits = _forward(graphdef, states, inputs, False)["logits"][-1]
+    logits = _forward(graphdef, states, inputs, False)['logits'][-1]
     pred = jnp.argmax(logits, axis=-1).astype(jnp.int32)
     return counts + metrics_lib.confusion_counts(pred, occ).astype(counts.dtype)
 
@@ -84,11 +85,11 @@ def make_eval_step(graphdef: nnx.GraphDef) -> Callable:
 def pad_batch(batch: dict, size: int) -> dict:
   """Pads a short (last) batch to `size` samples by repeating its last one with labels 255 (ignored, so the
   counts are unchanged); keeps one compiled shape and a batch divisible over the mesh."""
-  n = int(batch["occ"].shape[0])
+  n = int(batch['occ'].shape[0])
   if n >= size:
     return batch
   out = {k: np.concatenate([v, np.repeat(v[-1:], size - n, 0)]) for k, v in batch.items()}
-  out["occ"][n:] = IGNORE
+  out['occ'][n:] = IGNORE
   return out
 
 
@@ -98,7 +99,7 @@ def _to_host(counts) -> np.ndarray:
 
 def evaluate(model_or_state, loader: Iterable[dict], *, num_batches: int | None = None,
              eval_step: Callable | None = None, put_batch: Callable[[dict], Any] | None = None,
-             pad_to: int | None = None, progress: bool = True, desc: str = "eval") -> dict:
+             pad_to: int | None = None, progress: bool = True, desc: str = 'eval') -> dict:
   """Metrics of the (EMA) model over one pass of `loader`.
 
   Args:
@@ -121,29 +122,29 @@ def evaluate(model_or_state, loader: Iterable[dict], *, num_batches: int | None 
   for i, batch in enumerate(bar):
     if num_batches is not None and i >= num_batches:
       break
-    num_samples += int(batch["occ"].shape[0])
-    num_frames = int(batch["images"].shape[1]) // NUM_CAMERAS
-    pad_to = pad_to or int(batch["occ"].shape[0])
-    batch = pad_batch({k: batch[k] for k in (*MODEL_KEYS, "occ")}, pad_to)
-    batch_voxels = int(np.prod(batch["occ"].shape))
+    num_samples += int(batch['occ'].shape[0])
+    num_frames = int(batch['images'].shape[1]) // NUM_CAMERAS
+    pad_to = pad_to or int(batch['occ'].shape[0])
+    batch = pad_batch({k: batch[k] for k in (*MODEL_KEYS, 'occ')}, pad_to)
+    batch_voxels = int(np.prod(batch['occ'].shape))
     if counts is None or voxels + batch_voxels > INT32_MAX:  # flush before an int32 count could overflow
       total += _to_host(counts)
       counts, voxels = jnp.zeros((NUM_CLASSES, 3), jnp.int32), 0
     dev = put(batch)
-    counts = step(states, counts, model_inputs(dev), dev["occ"])
+    counts = step(states, counts, model_inputs(dev), dev['occ'])
     voxels += batch_voxels
   bar.close()
   counts = total + _to_host(counts)
   result = metrics_lib.iou_from_counts(counts)
-  return dict(iou=result["iou"], miou=result["miou"], per_class=[float(v) for v in result["per_class"]],
+  return dict(iou=result['iou'], miou=result['miou'], per_class=[float(v) for v in result['per_class']],
               counts=counts.tolist(), num_samples=num_samples, num_frames=num_frames)
 
 
 def results_table(rows: dict[str, dict]) -> str:
   """Markdown table in the paper's Table 1 layout (percent): name -> dict(iou, miou, per_class [16])."""
-  head = ["Method", "IoU", "mIoU", *metrics_lib.TABLE_HEADERS]
-  lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+  head = ['Method', 'IoU', 'mIoU', *metrics_lib.TABLE_HEADERS]
+  lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
   for name, r in rows.items():
-    vals = [f"{100 * float(v):.2f}" for v in (r["iou"], r["miou"], *r["per_class"])]
-    lines.append("| " + " | ".join([name, *vals]) + " |")
-  return "\n".join(lines)
+    vals = [f'{100 * float(v):.2f}' for v in (r['iou'], r['miou'], *r['per_class'])]
+    lines.append('| ' + ' | '.join([name, *vals]) + ' |')
+  return '\n'.join(lines)

@@ -34,7 +34,7 @@ class MetricLogger:
       os.makedirs(workdir, exist_ok=True)
       self._jsonl = open(os.path.join(workdir, 'metrics.jsonl'), 'a', encoding='utf-8')
       if tensorboard:
-        import tensorboardX  # pylint: disable=g-import-not-at-top
+        import tensorboardX
         self._tb = tensorboardX.SummaryWriter(os.path.join(workdir, 'tb'))
 
   def write(self, step: int, metrics: Mapping, prefix: str = ''):

@@ -46,7 +46,7 @@ class Task:
 
 def build_model(cfg: Config, rngs: nnx.Rngs) -> nnx.Module:
   """VGGTOcc from cfg.model; the encoder / neck start from converted weights when their checkpoints are set."""
-  from vggt_occ_jax.models.occ.model import VGGTOcc  # pylint: disable=g-import-not-at-top
+  from vggt_occ_jax.models.occ.model import VGGTOcc
   model = VGGTOcc(cfg.model, rngs=rngs)
   enc, neck = cfg.model.encoder, cfg.model.neck
   if enc.checkpoint:  # the per-view DINOv2 encoder takes the aggregator's ViT
@@ -64,8 +64,8 @@ def micro_batch_data(cfg: Config) -> DataConfig:
 
 def occupancy_task() -> Task:
   """The real pieces: VGGTOcc, its trainable filter, the occupancy loss and the grain loaders of data.pipeline."""
-  from vggt_occ_jax.data import pipeline  # pylint: disable=g-import-not-at-top
-  from vggt_occ_jax.models.occ import model as model_lib  # pylint: disable=g-import-not-at-top
+  from vggt_occ_jax.data import pipeline
+  from vggt_occ_jax.models.occ import model as model_lib
 
   def train_data(cfg):
     return iter(pipeline.make_loader(cfg.data, 'train', seed=cfg.seed, shuffle=True))
@@ -142,7 +142,7 @@ def _check_finite(step: int, metrics: dict, max_bad: int):
 
 def validate(run: Run, task: Task, *, eval_step=None, progress: bool = True) -> dict:
   """`evaluate.evaluate` over the val split with the EMA params (sharded like the train batch)."""
-  from vggt_occ_jax.train import evaluate as eval_lib  # pylint: disable=g-import-not-at-top
+  from vggt_occ_jax.train import evaluate as eval_lib
   cfg = run.cfg
   num_batches = None if cfg.train.eval_batches < 0 else int(cfg.train.eval_batches)
   put = lambda b: mesh_lib.shard_batch(b, run.batch_sharding)
@@ -172,7 +172,7 @@ def train(cfg: Config, task: Task, *, resume: bool = False, progress: bool = Tru
   logger = log_lib.MetricLogger(cfg.workdir, tensorboard=tcfg.tensorboard)
   eval_step, val = None, None
   if task.val_data is not None:
-    from vggt_occ_jax.train import evaluate as eval_lib  # pylint: disable=g-import-not-at-top
+    from vggt_occ_jax.train import evaluate as eval_lib
     eval_step = eval_lib.make_eval_step(run.graphdef)
   bar = tqdm.tqdm(total=tcfg.steps, initial=start, desc='train', dynamic_ncols=True,
                   disable=not progress or jax.process_index() != 0)

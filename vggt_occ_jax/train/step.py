@@ -28,7 +28,7 @@ def occupancy_objective(train_cfg: TrainConfig) -> Objective:
   ``train.lovasz_groups`` > 1 averages one Lovasz loss per group of consecutive samples (as DDP's per-GPU loss),
   so on a batch-sharded mesh with one group per data shard the sort stays on its device.
   """
-  from vggt_occ_jax import losses  # pylint: disable=g-import-not-at-top
+  from vggt_occ_jax import losses
 
   def objective(model, batch, rng):
     del rng  # the model is deterministic in training

@@ -15,7 +15,7 @@ def gate_bev(gate: np.ndarray) -> np.ndarray:
   if gate.ndim == 4:
     gate = gate.mean(-1)
   if gate.ndim != 3:
-    raise ValueError(f"gate_bev: expected [X,Y,Z(,C)], got {gate.shape}")
+    raise ValueError(f'gate_bev: expected [X,Y,Z(,C)], got {gate.shape}')
   return np.flipud(gate.mean(-1).T)
 
 

@@ -12,11 +12,12 @@ import os
 import cv2
 import numpy as np
 
-from vggt_occ_jax.viz import bev, colors, gates as gates_viz
+from vggt_occ_jax.viz import bev, colors
+from vggt_occ_jax.viz import gates as gates_viz
 
 # Camera index (SurroundOcc order FRONT, FRONT_RIGHT, FRONT_LEFT, BACK, BACK_LEFT, BACK_RIGHT) per mosaic cell.
 CAMERA_GRID = ((2, 0, 1), (4, 3, 5))
-CAMERA_NAMES = ("FRONT", "FRONT_RIGHT", "FRONT_LEFT", "BACK", "BACK_LEFT", "BACK_RIGHT")
+CAMERA_NAMES = ('FRONT', 'FRONT_RIGHT', 'FRONT_LEFT', 'BACK', 'BACK_LEFT', 'BACK_RIGHT')
 FONT = cv2.FONT_HERSHEY_SIMPLEX
 TITLE_H = 18
 PAD = 4
@@ -86,7 +87,7 @@ def legend(width: int) -> np.ndarray:
 
 
 def sample_report(images: np.ndarray, preds: list[np.ndarray], gt: np.ndarray,
-                  gates: list[np.ndarray] | None = None, *, tile: int = 160, title: str = "") -> np.ndarray:
+                  gates: list[np.ndarray] | None = None, *, tile: int = 160, title: str = '') -> np.ndarray:
   """The per-sample figure as uint8 RGB [H,W,3].
 
   Args:
@@ -99,14 +100,14 @@ def sample_report(images: np.ndarray, preds: list[np.ndarray], gt: np.ndarray,
   gates = list(gates or [])
   bev_row = []
   for s, pred in enumerate(preds):
-    name = "pred S%d (final)" % s if s == len(preds) - 1 else "pred S%d" % s
+    name = f'pred S{s} (final)' if s == len(preds) - 1 else f'pred S{s}'
     bev_row.append(_titled(bev_tile(pred, tile), name))
     if s < len(gates):
       heat = gates_viz.gate_heatmap(gates[s], (tile, tile))
       bar = gates_viz.colorbar(tile)
       bev_row.append(_titled(np.concatenate([heat, np.full((tile, 2, 3), BACKGROUND, np.uint8), bar], 1),
-                             "gate L%d (coarse=1)" % s))
-  bev_row.append(_titled(bev_tile(gt, tile), "ground truth"))
+                             f'gate L{s} (coarse=1)'))
+  bev_row.append(_titled(bev_tile(gt, tile), 'ground truth'))
   bev_strip = _stack(bev_row, axis=1)
   rows = [camera_mosaic(images[:len(CAMERA_NAMES)], bev_strip.shape[1]), bev_strip, legend(bev_strip.shape[1])]
   if title:
@@ -116,6 +117,6 @@ def sample_report(images: np.ndarray, preds: list[np.ndarray], gt: np.ndarray,
 
 def write_png(path: str, rgb: np.ndarray) -> None:
   """Writes an RGB uint8 image as PNG (creating the folder)."""
-  os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+  os.makedirs(os.path.dirname(path) or '.', exist_ok=True)
   if not cv2.imwrite(path, np.ascontiguousarray(rgb[..., ::-1])):
-    raise OSError(f"could not write {path}")
+    raise OSError(f'could not write {path}')

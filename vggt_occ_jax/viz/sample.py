@@ -35,7 +35,7 @@ def sample_picture(sample, width=900) -> np.ndarray:
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
   parser.add_argument('--config', default=configs.DEFAULT, help='sizes (image, grid) come from here')
-  parser.add_argument('--root', default=None, help='data root (default: the config\'s data.root)')
+  parser.add_argument('--root', default=None, help="data root (default: the config's data.root)")
   parser.add_argument('--split', default='train', choices=('train', 'val'))
   parser.add_argument('--index', type=int, default=0)
   parser.add_argument('--augment', action='store_true', help='show the training augmentation (seed 0)')

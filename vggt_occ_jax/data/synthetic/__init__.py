@@ -2,13 +2,13 @@
 
 A scene lives in a world frame equal to the LiDAR frame of its first keyframe (+x right, +y forward, +z up).
 The ground is a plane through z = -1.84 m under the ego (the LiDAR height of the nuScenes rig) with a random
-slope of up to data.synthetic.max_slope_deg (default 1 deg), so the ground voxel layer varies per scene. It holds a main road at a random angle
-(+-35 deg from +y) and lateral offset, sidewalks, an optional cross road, roadside zones (buildings, park,
-parking, construction site) in random order, and objects of every class with typical sizes and places: cars,
-trucks (some pulling trailers), buses and motorcycles in lanes, bicycles at the kerb, pedestrians on sidewalks,
-barrier rows and cone rows at road works, construction vehicles on sites, poles and buildings (manmade), trees,
-bushes and hedges (vegetation). Each keyframe moves the ego 3-8 m along the road (following the ground's
-height; the LiDAR stays level).
+slope of up to data.synthetic.max_slope_deg (default 1 deg), so the ground voxel layer varies per scene. It
+holds a main road at a random angle (+-35 deg from +y) and lateral offset, sidewalks, an optional cross road,
+roadside zones (buildings, park, parking, construction site) in random order, and objects of every class with
+typical sizes and places: cars, trucks (some pulling trailers), buses and motorcycles in lanes, bicycles at
+the kerb, pedestrians on sidewalks, barrier rows and cone rows at road works, construction vehicles on sites,
+poles and buildings (manmade), trees, bushes and hedges (vegetation). Each keyframe moves the ego 3-8 m along
+the road (following the ground's height; the LiDAR stays level).
 
 The six cameras of the real nuScenes rig (`rig.py`, intrinsics scaled to data.image_size) are rendered by
 ray casting boxes and ellipsoids with a z-buffer (each primitive only tests the pixels inside its projected

@@ -59,7 +59,8 @@ def scene_samples(args):
       cam2ego = lidar2ego @ cam2lidar[c]
       cams[cam] = dict(
         data_path=rel, type=cam, sample_data_token=f'{tokens[f]}-{cam}',
-        sensor2ego_translation=cam2ego[:3, 3].tolist(), sensor2ego_rotation=rig.matrix_to_quat(cam2ego[:3, :3]).tolist(),
+        sensor2ego_translation=cam2ego[:3, 3].tolist(),
+        sensor2ego_rotation=rig.matrix_to_quat(cam2ego[:3, :3]).tolist(),
         ego2global_translation=ego2global[:3, 3].tolist(),
         ego2global_rotation=rig.matrix_to_quat(ego2global[:3, :3]).tolist(),
         timestamp=0, sensor2lidar_rotation=cam2lidar[c][:3, :3].copy(),

@@ -4,9 +4,25 @@ wheels, stripes, foliage noise, lane markings) x Lambert shading (sun) x depth f
 import numpy as np
 
 from vggt_occ_jax.data.synthetic.raycast import cast
-from vggt_occ_jax.data.synthetic.scene import (BARRIER, BASE_COLOUR, BICYCLE, BUS, CAR, CONE, CONSTRUCTION, MANMADE,
-                                               MOTORCYCLE, OTHER_FLAT, PEDESTRIAN, ROAD, SIDEWALK, TERRAIN, TRAILER,
-                                               TRUCK, VEGETATION)
+from vggt_occ_jax.data.synthetic.scene import (
+  BARRIER,
+  BASE_COLOUR,
+  BICYCLE,
+  BUS,
+  CAR,
+  CONE,
+  CONSTRUCTION,
+  MANMADE,
+  MOTORCYCLE,
+  OTHER_FLAT,
+  PEDESTRIAN,
+  ROAD,
+  SIDEWALK,
+  TERRAIN,
+  TRAILER,
+  TRUCK,
+  VEGETATION,
+)
 
 _SUN = np.array([0.35, -0.45, 0.82]) / np.linalg.norm([0.35, -0.45, 0.82])
 

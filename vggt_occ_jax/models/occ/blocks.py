@@ -24,7 +24,6 @@ from vggt_occ_jax.config import PadaConfig
 from vggt_occ_jax.models import linear as linear_lib
 from vggt_occ_jax.models.occ.pada import PADA
 
-
 # 'auto': shifted sums on CPU, lax grouped conv elsewhere; 'conv' / 'shifted' force one (benchmarks).
 DW_IMPL = 'auto'
 

@@ -22,6 +22,7 @@ from vggt_occ_jax.models import linear as linear_lib
 from vggt_occ_jax.models.occ.blocks import ConvBlock3d, CrossBlock, PatchSplit, map_slabs
 from vggt_occ_jax.models.occ.fusion import Fusion
 
+
 def scale_grids(grid_size: Sequence[int], num_scales: int) -> list[tuple[int, int, int]]:
   """Finest grid -> per-scale grids, coarse to fine (each halves the previous)."""
   f = 2 ** (num_scales - 1)

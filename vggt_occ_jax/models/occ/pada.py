@@ -86,7 +86,7 @@ class PADA(nnx.Module):
                stage3: bool, query_chunk: int | None, offset_init_radius: float = 0.5, dtype=jnp.float32,
                param_dtype=jnp.float32, rngs: nnx.Rngs):
     if dim % num_heads:
-      raise ValueError(f"dim {dim} not divisible by num_heads {num_heads}")
+      raise ValueError(f'dim {dim} not divisible by num_heads {num_heads}')
     self.dim, self.num_heads, self.num_levels, self.num_points = dim, num_heads, num_levels, num_points
     self.stage1, self.stage2, self.stage3 = stage1, stage2, stage3
     self.query_chunk, self.dtype = query_chunk, dtype
@@ -156,7 +156,7 @@ class PADA(nnx.Module):
     ``gate`` (channel-mean gamma, stage 3 only)).
     """
     if len(features) != self.num_levels:
-      raise ValueError(f"expected {self.num_levels} feature levels, got {len(features)}")
+      raise ValueError(f'expected {self.num_levels} feature levels, got {len(features)}')
     b, n = features[0].shape[:2]
     shapes = tuple((int(f.shape[2]), int(f.shape[3])) for f in features)
     flat = jnp.concatenate([f.reshape(b, n, -1, self.dim) for f in features], axis=2)
@@ -229,16 +229,16 @@ class PADA(nnx.Module):
                                attn.reshape(b * n, q, hd, lv, pt)).reshape(b, n, q, c)
 
     seen_f = seen.astype(acc)[..., None]  # [B, N, Q, 1]
-    aux = {"mask": seen}
+    aux = {'mask': seen}
     if self.stage3:
       gate_logits = self._gates(query, jac_ref, seen).astype(acc)
       log_gate = jnp.where(seen[..., None], jax.nn.log_sigmoid(gate_logits), _MASKED_LOGIT)
       weight = jax.nn.softmax(log_gate, axis=1) * seen_f  # = m gamma / sum_n m gamma; 0 if unseen by all
-      aux["gate"] = jnp.mean(jax.nn.sigmoid(gate_logits) * seen_f, -1)
+      aux['gate'] = jnp.mean(jax.nn.sigmoid(gate_logits) * seen_f, -1)
     else:
       weight = seen_f / jnp.maximum(jnp.sum(seen_f, axis=1, keepdims=True), 1.0)
     slots = jnp.sum(weight * sampled.astype(acc), axis=1)
-    aux["camera_weight"] = jnp.mean(weight, -1)
+    aux['camera_weight'] = jnp.mean(weight, -1)
     out = self.output_proj(slots.astype(self.dtype)) + query
     return out.astype(query.dtype), aux
 
@@ -249,18 +249,18 @@ def load_surroundocc_sca(layer: PADA, params: dict) -> None:
   Only valid with stage 1 off (2D offsets); stage 2/3 parameters are left as they are.
   """
   table = {
-      "deformable_attention.sampling_offsets": layer.sampling_offsets,
-      "deformable_attention.attention_weights": layer.attention_weights,
-      "deformable_attention.value_proj": layer.value_proj,
-      "output_proj": layer.output_proj,
+      'deformable_attention.sampling_offsets': layer.sampling_offsets,
+      'deformable_attention.attention_weights': layer.attention_weights,
+      'deformable_attention.value_proj': layer.value_proj,
+      'output_proj': layer.output_proj,
   }
   for name, linear in table.items():
-    weight, bias = np.asarray(params[f"{name}.weight"]), np.asarray(params[f"{name}.bias"])
+    weight, bias = np.asarray(params[f'{name}.weight']), np.asarray(params[f'{name}.bias'])
     kernel = linear.kernel[...]
     if weight.T.shape != kernel.shape:
-      raise ValueError(f"{name}: {weight.shape} does not fit {kernel.shape}")
+      raise ValueError(f'{name}: {weight.shape} does not fit {kernel.shape}')
     linear.kernel[...] = jnp.asarray(weight.T, kernel.dtype)
     linear.bias[...] = jnp.asarray(bias, kernel.dtype)
 
 
-__all__ = ["PADA", "load_surroundocc_sca", "SIGMA_EPS", "JACOBIAN_SCALE"]
+__all__ = ['PADA', 'load_surroundocc_sca', 'SIGMA_EPS', 'JACOBIAN_SCALE']

@@ -22,7 +22,7 @@ from vggt_occ_jax.models.vggt import rope as rope_lib
 from vggt_occ_jax.models.vggt.config import AggregatorConfig
 from vggt_occ_jax.models.vggt.dinov2 import DinoViT, normalize_images, resolve_layers
 
-__all__ = ["Aggregator", "AggregatorConfig"]
+__all__ = ['Aggregator', 'AggregatorConfig']
 
 
 def _special_tokens(token: jax.Array, b: int, s: int) -> jax.Array:
@@ -70,16 +70,16 @@ class Aggregator(nnx.Module):
 
     pos = rope_lib.token_positions((hp, wp), cfg.patch_start_idx)
     cos, sin = rope_lib.rope_tables(pos, cfg.head_dim, cfg.rope_freq)  # [P, hd]
-    rope = {"frame": (cos, sin), "global": (jnp.tile(cos, (s, 1)), jnp.tile(sin, (s, 1)))}
-    shape = {"frame": (b * s, n_tok, c), "global": (b, s * n_tok, c)}
+    rope = {'frame': (cos, sin), 'global': (jnp.tile(cos, (s, 1)), jnp.tile(sin, (s, 1)))}
+    shape = {'frame': (b * s, n_tok, c), 'global': (b, s * n_tok, c)}
 
     k = cfg.aa_block_size
     wanted = resolve_layers(layers, cfg.depth)
     keep = tuple(dict.fromkeys(wanted))  # unique, in order
     apply_f, params_f = layers_lib.unstack(self.frame_blocks, self.remat)
     apply_g, params_g = layers_lib.unstack(self.global_blocks, self.remat)
-    apply = {"frame": apply_f, "global": apply_g}
-    params = {"frame": params_f, "global": params_g}
+    apply = {'frame': apply_f, 'global': apply_g}
+    params = {'frame': params_f, 'global': params_g}
     buf, slot = layers_lib.keep_buffer(cfg.depth, keep, jax.ShapeDtypeStruct((b, s, n_tok, 2 * c), x.dtype))
 
     def body(carry, j):
@@ -92,9 +92,9 @@ class Aggregator(nnx.Module):
           x = apply[kind](layers_lib.row(params[kind], j * k + i), x, rope[kind])
           outs[kind].append(x.reshape(b, s, n_tok, c))
       for i in range(k):
-        layer = jnp.concatenate([outs["frame"][i], outs["global"][i]], axis=-1)
+        layer = jnp.concatenate([outs['frame'][i], outs['global'][i]], axis=-1)
         buf = jax.lax.dynamic_update_index_in_dim(buf, layer, slot[j * k + i], 0)
-      return (x.reshape(shape["frame"]), buf), None
+      return (x.reshape(shape['frame']), buf), None
 
     groups = max(keep) // k + 1 if keep else 0  # later groups feed no requested layer
     (_, buf), _ = jax.lax.scan(body, (x, buf), jnp.arange(groups))

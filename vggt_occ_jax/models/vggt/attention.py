@@ -34,7 +34,7 @@ _FWD_BLOCK_BYTES = 12 * 2**20
 _BWD_BLOCK_BYTES = 8 * 2**20
 
 
-_DEFAULT_IMPL = contextvars.ContextVar("attention_impl", default="auto")
+_DEFAULT_IMPL = contextvars.ContextVar('attention_impl', default='auto')
 
 
 @contextlib.contextmanager
@@ -50,9 +50,9 @@ def implementation(impl: str):
 def attention_reference(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
   """Plain attention: logits and softmax in float32, matmuls in the input dtype."""
   scale = 1.0 / math.sqrt(q.shape[-1])
-  logits = jnp.einsum("bqhd,bkhd->bhqk", q, k, preferred_element_type=jnp.float32) * scale
+  logits = jnp.einsum('bqhd,bkhd->bhqk', q, k, preferred_element_type=jnp.float32) * scale
   probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-  return jnp.einsum("bhqk,bkhd->bqhd", probs, v, preferred_element_type=jnp.float32).astype(q.dtype)
+  return jnp.einsum('bhqk,bkhd->bqhd', probs, v, preferred_element_type=jnp.float32).astype(q.dtype)
 
 
 def _acc(dtype) -> jnp.dtype:
@@ -69,9 +69,9 @@ def _block_forward(q: jax.Array, k: jax.Array, v1: jax.Array) -> tuple[jax.Array
   """
   acc = _acc(q.dtype)
   hd = q.shape[-1]
-  s = jnp.einsum("bqd,bkd->bqk", q, k, preferred_element_type=acc)
+  s = jnp.einsum('bqd,bkd->bqk', q, k, preferred_element_type=acc)
   m = jnp.max(s, axis=-1)
-  o = jnp.einsum("bqk,bkd->bqd", jnp.exp(s - m[..., None]).astype(v1.dtype), v1, preferred_element_type=acc)
+  o = jnp.einsum('bqk,bkd->bqd', jnp.exp(s - m[..., None]).astype(v1.dtype), v1, preferred_element_type=acc)
   denom = o[..., hd]
   return o[..., :hd] / denom[..., None], m + jnp.log(denom)
 
@@ -82,13 +82,13 @@ def _block_backward(q, k, v, out, lse, dout):
   p = exp(q k^T - lse) is recomputed; ds = p * (dout v^T - rowsum(dout * out)).
   """
   acc = _acc(q.dtype)
-  p = jnp.exp(jnp.einsum("bhqd,bhkd->bhqk", q, k, preferred_element_type=acc) - lse[..., None])
-  dv = jnp.einsum("bhqk,bhqd->bhkd", p.astype(v.dtype), dout.astype(v.dtype), preferred_element_type=acc)
-  dp = jnp.einsum("bhqd,bhkd->bhqk", dout.astype(v.dtype), v, preferred_element_type=acc)
+  p = jnp.exp(jnp.einsum('bhqd,bhkd->bhqk', q, k, preferred_element_type=acc) - lse[..., None])
+  dv = jnp.einsum('bhqk,bhqd->bhkd', p.astype(v.dtype), dout.astype(v.dtype), preferred_element_type=acc)
+  dp = jnp.einsum('bhqd,bhkd->bhqk', dout.astype(v.dtype), v, preferred_element_type=acc)
   delta = jnp.sum(dout.astype(acc) * out, axis=-1, keepdims=True)
   ds = (p * (dp - delta)).astype(q.dtype)
-  dq = jnp.einsum("bhqk,bhkd->bhqd", ds, k, preferred_element_type=acc)
-  dk = jnp.einsum("bhqk,bhqd->bhkd", ds, q, preferred_element_type=acc)
+  dq = jnp.einsum('bhqk,bhkd->bhqd', ds, k, preferred_element_type=acc)
+  dk = jnp.einsum('bhqk,bhqd->bhkd', ds, q, preferred_element_type=acc)
   return dq, dk, dv
 
 
@@ -178,13 +178,13 @@ def attention_chunked(q: jax.Array, k: jax.Array, v: jax.Array, *, block: int | 
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, impl: str | None = None) -> jax.Array:
   """Attention on [B, N, heads, hd] inputs (fp32 or bf16); returns [B, N, heads, hd] in q.dtype."""
   impl = impl or _DEFAULT_IMPL.get()
-  if impl == "auto":
+  if impl == 'auto':
     half = q.dtype in (jnp.bfloat16, jnp.float16)
-    impl = "cudnn" if jax.default_backend() == "gpu" and half else "chunked"
-  if impl == "reference":
+    impl = 'cudnn' if jax.default_backend() == 'gpu' and half else 'chunked'
+  if impl == 'reference':
     return attention_reference(q, k, v)
-  if impl == "chunked":
+  if impl == 'chunked':
     return attention_chunked(q, k, v)
-  if impl == "cudnn":
-    return jax.nn.dot_product_attention(q, k, v, implementation="cudnn")
-  raise ValueError(f"unknown attention impl {impl!r}")
+  if impl == 'cudnn':
+    return jax.nn.dot_product_attention(q, k, v, implementation='cudnn')
+  raise ValueError(f'unknown attention impl {impl!r}')

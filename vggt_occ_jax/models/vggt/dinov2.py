@@ -40,7 +40,7 @@ def resolve_layers(layers: Sequence[int] | None, depth: int) -> tuple[int, ...]:
     return tuple(range(depth))
   out = tuple(int(i) % depth if -depth <= int(i) < depth else None for i in layers)
   if None in out:
-    raise ValueError(f"layers {tuple(layers)} out of range for depth {depth}")
+    raise ValueError(f'layers {tuple(layers)} out of range for depth {depth}')
   return out
 
 
@@ -49,7 +49,7 @@ class PatchEmbed(nnx.Module):
 
   def __init__(self, patch_size: int, dim: int, *, dtype, rngs: nnx.Rngs):
     self.patch_size = patch_size
-    self.proj = nnx.Conv(3, dim, (patch_size, patch_size), strides=patch_size, padding="VALID",
+    self.proj = nnx.Conv(3, dim, (patch_size, patch_size), strides=patch_size, padding='VALID',
                          kernel_init=layers_lib.TORCH_LINEAR_INIT, dtype=dtype, param_dtype=jnp.float32,
                          rngs=rngs)
 
@@ -57,7 +57,7 @@ class PatchEmbed(nnx.Module):
     n, h, w, _ = x.shape
     p = self.patch_size
     if h % p or w % p:
-      raise ValueError(f"image size {(h, w)} is not a multiple of the patch size {p}")
+      raise ValueError(f'image size {(h, w)} is not a multiple of the patch size {p}')
     return self.proj(x).reshape(n, (h // p) * (w // p), -1)
 
 

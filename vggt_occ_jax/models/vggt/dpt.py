@@ -27,13 +27,13 @@ from flax import nnx
 from vggt_occ_jax.models.vggt.layers import TORCH_LINEAR_INIT
 
 _ACTIVATIONS = {
-  "inv_log": lambda x: jnp.sign(x) * jnp.expm1(jnp.abs(x)),
-  "exp": jnp.exp,
-  "relu": jax.nn.relu,
-  "sigmoid": jax.nn.sigmoid,
-  "linear": lambda x: x,
+  'inv_log': lambda x: jnp.sign(x) * jnp.expm1(jnp.abs(x)),
+  'exp': jnp.exp,
+  'relu': jax.nn.relu,
+  'sigmoid': jax.nn.sigmoid,
+  'linear': lambda x: x,
 }
-_CONF_ACTIVATIONS = {"expp1": lambda c: 1 + jnp.exp(c), "expp0": jnp.exp, "sigmoid": jax.nn.sigmoid}
+_CONF_ACTIVATIONS = {'expp1': lambda c: 1 + jnp.exp(c), 'expp0': jnp.exp, 'sigmoid': jax.nn.sigmoid}
 
 
 # --- static helpers (numpy at trace time) ---------------------------------------------------------------------
@@ -108,7 +108,7 @@ class PatchUpsample(nnx.Module):
   def __call__(self, x: jax.Array) -> jax.Array:  # [N, h, w, I] -> [N, k*h, k*w, O]
     n, h, w, _ = x.shape
     kernel = self.kernel[...].astype(self.dtype)
-    y = jnp.einsum("nhwc,ijco->nhiwjo", x.astype(self.dtype), kernel)
+    y = jnp.einsum('nhwc,ijco->nhiwjo', x.astype(self.dtype), kernel)
     return y.reshape(n, h * self.k, w * self.k, -1) + self.bias[...].astype(self.dtype)
 
 
@@ -146,9 +146,9 @@ class Scratch(nnx.Module):
   def __init__(self, out_channels, features: int, *, feature_only: bool, output_dim: int, dtype,
                rngs: nnx.Rngs):
     for i, c in enumerate(out_channels, start=1):
-      setattr(self, f"layer{i}_rn", _conv(c, features, 3, bias=False, dtype=dtype, rngs=rngs))
+      setattr(self, f'layer{i}_rn', _conv(c, features, 3, bias=False, dtype=dtype, rngs=rngs))
     for i in range(1, 5):
-      setattr(self, f"refinenet{i}", FeatureFusionBlock(features, has_residual=i != 4, dtype=dtype, rngs=rngs))
+      setattr(self, f'refinenet{i}', FeatureFusionBlock(features, has_residual=i != 4, dtype=dtype, rngs=rngs))
     conv1_out = features if feature_only else features // 2
     self.output_conv1 = _conv(features, conv1_out, 3, dtype=dtype, rngs=rngs)
     self.output_conv2 = None if feature_only else nnx.Sequential(
@@ -172,10 +172,10 @@ class DPTHead(nnx.Module):
   def __init__(self, dim_in: int, *, patch_size: int = 14, features: int = 256,
                out_channels: Sequence[int] = (256, 512, 1024, 1024),
                intermediate_layer_idx: Sequence[int] = (4, 11, 17, 23), output_dim: int = 4,
-               activation: str = "inv_log", conf_activation: str = "expp1", pos_embed: bool = True,
+               activation: str = 'inv_log', conf_activation: str = 'expp1', pos_embed: bool = True,
                feature_only: bool = False, down_ratio: int = 1, dtype=jnp.float32, rngs: nnx.Rngs):
     if not feature_only and (activation not in _ACTIVATIONS or conf_activation not in _CONF_ACTIVATIONS):
-      raise ValueError(f"unsupported activation {activation!r} / {conf_activation!r}")
+      raise ValueError(f'unsupported activation {activation!r} / {conf_activation!r}')
     self.patch_size, self.down_ratio, self.dtype = patch_size, down_ratio, dtype
     self.intermediate_layer_idx = tuple(intermediate_layer_idx)
     self.activation, self.conf_activation = activation, conf_activation
@@ -202,8 +202,8 @@ class DPTHead(nnx.Module):
     if isinstance(tokens, Mapping):
       return tokens[layer]
     if not -len(tokens) <= layer < len(tokens):
-      raise IndexError(f"tokens has {len(tokens)} layers, level {i} needs layer {layer}: pass the full layer list "
-                       "or a {layer: tokens} dict")
+      raise IndexError(f'tokens has {len(tokens)} layers, level {i} needs layer {layer}: pass the full layer list '
+                       'or a {layer: tokens} dict')
     return tokens[layer]
 
   def _top_down(self, tokens, image_hw, patch_start_idx: int):
@@ -217,7 +217,7 @@ class DPTHead(nnx.Module):
       x = self._add_pos_embed(self.projects[i](x), image_hw)
       levels.append(self.resize_layers[i](x))
     sc = self.scratch
-    l1, l2, l3, l4 = (getattr(sc, f"layer{i + 1}_rn")(x) for i, x in enumerate(levels))
+    l1, l2, l3, l4 = (getattr(sc, f'layer{i + 1}_rn')(x) for i, x in enumerate(levels))
     r4 = sc.refinenet4(l4, size=l3.shape[1:3])
     r3 = sc.refinenet3(r4, l3, size=l2.shape[1:3])
     r2 = sc.refinenet2(r3, l2, size=l1.shape[1:3])

@@ -20,7 +20,7 @@ import numpy as np
 from vggt_occ_jax.models.vggt.keymap import Rule, conv2d
 
 # Prefixes of the DPT heads inside a VGGT checkpoint.
-VGGT_PREFIXES = ("point_head.", "depth_head.", "track_head.feature_extractor.")
+VGGT_PREFIXES = ('point_head.', 'depth_head.', 'track_head.feature_extractor.')
 
 
 def conv_transpose(a: np.ndarray) -> np.ndarray:
@@ -28,14 +28,14 @@ def conv_transpose(a: np.ndarray) -> np.ndarray:
   return a.transpose(2, 3, 0, 1)
 
 
-def dpt_rules(prefix: str = "") -> list[Rule]:
+def dpt_rules(prefix: str = '') -> list[Rule]:
   """Rules for one DPTHead; `prefix` (e.g. "depth_head.") is prepended to every pattern."""
   p = re.escape(prefix)
   return [
-    Rule(rf"{p}norm\.weight", "norm.scale"),
-    Rule(rf"{p}scratch\.output_conv2\.(\d+)\.weight", r"scratch.output_conv2.layers.\1.kernel", conv2d),
-    Rule(rf"{p}scratch\.output_conv2\.(\d+)\.bias", r"scratch.output_conv2.layers.\1.bias"),
-    Rule(rf"{p}resize_layers\.([01])\.weight", r"resize_layers.\1.kernel", conv_transpose),
-    Rule(rf"{p}(projects\.\d+|resize_layers\.3|scratch\.[\w.]+)\.weight", r"\1.kernel", conv2d),
-    Rule(rf"{p}((?:norm|projects\.\d+|resize_layers\.\d+|scratch\.[\w.]+))\.bias", r"\1.bias"),
+    Rule(rf'{p}norm\.weight', 'norm.scale'),
+    Rule(rf'{p}scratch\.output_conv2\.(\d+)\.weight', r'scratch.output_conv2.layers.\1.kernel', conv2d),
+    Rule(rf'{p}scratch\.output_conv2\.(\d+)\.bias', r'scratch.output_conv2.layers.\1.bias'),
+    Rule(rf'{p}resize_layers\.([01])\.weight', r'resize_layers.\1.kernel', conv_transpose),
+    Rule(rf'{p}(projects\.\d+|resize_layers\.3|scratch\.[\w.]+)\.weight', r'\1.kernel', conv2d),
+    Rule(rf'{p}((?:norm|projects\.\d+|resize_layers\.\d+|scratch\.[\w.]+))\.bias', r'\1.bias'),
   ]

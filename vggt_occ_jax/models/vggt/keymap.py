@@ -48,17 +48,17 @@ class KeyMappingError(UserError, ValueError):
 
   def __init__(self, missing: Sequence[str], unexpected: Sequence[str], misshaped: Sequence[str]):
     self.missing, self.unexpected, self.misshaped = list(missing), list(unexpected), list(misshaped)
-    parts = [f"{len(v)} {name}:\n  " + "\n  ".join(v) for name, v in
-             (("missing", self.missing), ("unexpected", self.unexpected), ("mis-shaped", self.misshaped)) if v]
-    super().__init__("state_dict does not match the model:\n" + "\n".join(parts))
+    parts = [f'{len(v)} {name}:\n  ' + '\n  '.join(v) for name, v in
+             (('missing', self.missing), ('unexpected', self.unexpected), ('mis-shaped', self.misshaped)) if v]
+    super().__init__('state_dict does not match the model:\n' + '\n'.join(parts))
 
 
 def parse_path(dotted: str) -> Path:
-  return tuple(int(p) if p.isdigit() else p for p in dotted.split("."))
+  return tuple(int(p) if p.isdigit() else p for p in dotted.split('.'))
 
 
 def path_str(path: Path) -> str:
-  return ".".join(str(p) for p in path)
+  return '.'.join(str(p) for p in path)
 
 
 def shape_view(shape: Sequence[int], dtype=np.float32) -> np.ndarray:
@@ -72,34 +72,34 @@ def block_rules(chain: str, target: str) -> list[Rule]:
   """Keys `{chain}.N.*` of a stacked Block chain at nnx path `target` (see models/vggt/layers.Block)."""
   c = re.escape(chain)
   rules = []
-  for sub in ("norm1", "norm2", "attn.q_norm", "attn.k_norm"):
-    rules += [Rule(rf"{c}\.(?P<layer>\d+)\.{re.escape(sub)}\.weight", f"{target}.{sub}.scale"),
-              Rule(rf"{c}\.(?P<layer>\d+)\.{re.escape(sub)}\.bias", f"{target}.{sub}.bias")]
-  for sub in ("attn.qkv", "attn.proj", "mlp.fc1", "mlp.fc2"):
-    rules += [Rule(rf"{c}\.(?P<layer>\d+)\.{re.escape(sub)}\.weight", f"{target}.{sub}.kernel", linear),
-              Rule(rf"{c}\.(?P<layer>\d+)\.{re.escape(sub)}\.bias", f"{target}.{sub}.bias")]
-  rules += [Rule(rf"{c}\.(?P<layer>\d+)\.(ls[12])\.gamma", rf"{target}.\2.gamma")]
+  for sub in ('norm1', 'norm2', 'attn.q_norm', 'attn.k_norm'):
+    rules += [Rule(rf'{c}\.(?P<layer>\d+)\.{re.escape(sub)}\.weight', f'{target}.{sub}.scale'),
+              Rule(rf'{c}\.(?P<layer>\d+)\.{re.escape(sub)}\.bias', f'{target}.{sub}.bias')]
+  for sub in ('attn.qkv', 'attn.proj', 'mlp.fc1', 'mlp.fc2'):
+    rules += [Rule(rf'{c}\.(?P<layer>\d+)\.{re.escape(sub)}\.weight', f'{target}.{sub}.kernel', linear),
+              Rule(rf'{c}\.(?P<layer>\d+)\.{re.escape(sub)}\.bias', f'{target}.{sub}.bias')]
+  rules += [Rule(rf'{c}\.(?P<layer>\d+)\.(ls[12])\.gamma', rf'{target}.\2.gamma')]
   return rules
 
 
-def dino_rules(target: str = "") -> list[Rule]:
+def dino_rules(target: str = '') -> list[Rule]:
   """A DINOv2 ViT state_dict (keys as `dinov2_vit*14_reg`) into a `DinoViT` at `target` ("" = the module)."""
-  t = f"{target}." if target else ""
+  t = f'{target}.' if target else ''
   return [
-    Rule(r"(cls_token|pos_embed|register_tokens|mask_token)", rf"{t}\1"),
-    Rule(r"patch_embed\.proj\.weight", f"{t}patch_embed.proj.kernel", conv2d),
-    Rule(r"patch_embed\.proj\.bias", f"{t}patch_embed.proj.bias"),
-    Rule(r"norm\.weight", f"{t}norm.scale"),
-    Rule(r"norm\.bias", f"{t}norm.bias"),
-    *block_rules("blocks", f"{t}blocks"),
+    Rule(r'(cls_token|pos_embed|register_tokens|mask_token)', rf'{t}\1'),
+    Rule(r'patch_embed\.proj\.weight', f'{t}patch_embed.proj.kernel', conv2d),
+    Rule(r'patch_embed\.proj\.bias', f'{t}patch_embed.proj.bias'),
+    Rule(r'norm\.weight', f'{t}norm.scale'),
+    Rule(r'norm\.bias', f'{t}norm.bias'),
+    *block_rules('blocks', f'{t}blocks'),
   ]
 
 
 def aggregator_rules() -> list[Rule]:
   """The `aggregator.*` keys of a VGGT checkpoint (prefix removed) into an `Aggregator`."""
-  nested = [Rule("patch_embed\\." + r.pattern, r.target, r.transform) for r in dino_rules("patch_embed")]
-  return [Rule(r"(camera_token|register_token)", r"\1"), *nested,
-          *block_rules("frame_blocks", "frame_blocks"), *block_rules("global_blocks", "global_blocks")]
+  nested = [Rule('patch_embed\\.' + r.pattern, r.target, r.transform) for r in dino_rules('patch_embed')]
+  return [Rule(r'(camera_token|register_token)', r'\1'), *nested,
+          *block_rules('frame_blocks', 'frame_blocks'), *block_rules('global_blocks', 'global_blocks')]
 
 
 # --- engine --------------------------------------------------------------------------------------------------
@@ -126,11 +126,11 @@ def apply_rules(tensors: Mapping[str, object], rules: Iterable[Rule], targets: M
     path = parse_path(hit[0].expand(hit[1].target)) if hit else None
     if path not in slots:
       if not allow_unexpected:
-        unexpected.append(key if hit is None else f"{key} (-> {path_str(path)}, not in the model)")
+        unexpected.append(key if hit is None else f'{key} (-> {path_str(path)}, not in the model)')
       continue
     m, rule = hit
     slot = slots[path]
-    layer = m.groupdict().get("layer")
+    layer = m.groupdict().get('layer')
     layer = None if layer is None else int(layer)
     slot.stacked = layer is not None
     arr = rule.transform(shape_view(value) if shapes_only else np.asarray(value))
@@ -148,8 +148,8 @@ def apply_rules(tensors: Mapping[str, object], rules: Iterable[Rule], targets: M
     want = set(range(slot.shape[0])) if slot.stacked else {None}
     lost = sorted(want - set(slot.sources), key=lambda i: -1 if i is None else i)
     if lost:
-      rows = "" if lost == [None] else f" rows {lost}"
-      missing.append(f"{path_str(path)}{rows} {slot.shape}")
+      rows = '' if lost == [None] else f' rows {lost}'
+      missing.append(f'{path_str(path)}{rows} {slot.shape}')
   if missing or unexpected or misshaped:
     raise KeyMappingError(missing, unexpected, misshaped)
   if shapes_only:

@@ -19,7 +19,7 @@ from vggt_occ_jax.models.vggt import attention as attention_lib
 from vggt_occ_jax.models.vggt import rope as rope_lib
 
 # torch's nn.Linear default init (kaiming_uniform(a=sqrt(5)): U(+-1/sqrt(fan_in))); used by aggregator blocks.
-TORCH_LINEAR_INIT = nnx.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+TORCH_LINEAR_INIT = nnx.initializers.variance_scaling(1.0 / 3.0, 'fan_in', 'uniform')
 # DINOv2's Linear init.
 DINO_LINEAR_INIT = nnx.initializers.truncated_normal(stddev=0.02)
 
@@ -131,7 +131,7 @@ def keep_buffer(depth: int, keep: Sequence[int], like: jax.ShapeDtypeStruct):
   `keep` must be unique.
   """
   if len(set(keep)) != len(keep):
-    raise ValueError(f"duplicate layers in {tuple(keep)}")
+    raise ValueError(f'duplicate layers in {tuple(keep)}')
   table = [len(keep)] * depth
   for pos, i in enumerate(keep):
     table[i] = pos

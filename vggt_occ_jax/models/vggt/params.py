@@ -29,16 +29,17 @@ from vggt_occ_jax.models.vggt.aggregator import Aggregator
 from vggt_occ_jax.models.vggt.config import AggregatorConfig
 from vggt_occ_jax.models.vggt.dinov2 import DinoEncoder, DinoViT
 
-AGGREGATOR = "aggregator"
-# VGGT's DPT heads (facebookresearch/vggt@44b3afb, vggt/models/vggt.py): constructor kwargs besides dim_in = 2 * embed_dim.
+AGGREGATOR = 'aggregator'
+# VGGT's DPT heads (facebookresearch/vggt@44b3afb, vggt/models/vggt.py): constructor kwargs besides
+# dim_in = 2 * embed_dim.
 HEADS = {
-  "point_head": dict(output_dim=4, activation="inv_log", conf_activation="expp1"),
-  "depth_head": dict(output_dim=2, activation="exp", conf_activation="expp1"),
-  "track_head.feature_extractor": dict(features=128, feature_only=True, down_ratio=2, pos_embed=False),
+  'point_head': dict(output_dim=4, activation='inv_log', conf_activation='expp1'),
+  'depth_head': dict(output_dim=2, activation='exp', conf_activation='expp1'),
+  'track_head.feature_extractor': dict(features=128, feature_only=True, down_ratio=2, pos_embed=False),
 }
 # Skipped unless converted: the heads this package does not port, and the DPT heads not asked for.
-SKIPPABLE_PREFIXES = ("camera_head.", "track_head.", "point_head.", "depth_head.")
-CONFIG_FILE = "config.json"
+SKIPPABLE_PREFIXES = ('camera_head.', 'track_head.', 'point_head.', 'depth_head.')
+CONFIG_FILE = 'config.json'
 
 
 def rules_for(module: nnx.Module) -> list[keymap.Rule]:
@@ -48,10 +49,10 @@ def rules_for(module: nnx.Module) -> list[keymap.Rule]:
   if isinstance(module, DinoViT):
     return keymap.dino_rules()
   if isinstance(module, DinoEncoder):
-    return keymap.dino_rules("patch_embed")
+    return keymap.dino_rules('patch_embed')
   if isinstance(module, dpt.DPTHead):
     return dpt_keys.dpt_rules()
-  raise TypeError(f"no key table for {type(module).__name__}")
+  raise TypeError(f'no key table for {type(module).__name__}')
 
 
 def param_shapes(module: nnx.Module) -> dict[keymap.Path, tuple[int, ...]]:
@@ -114,19 +115,19 @@ def check_keys(shapes: Mapping[str, Sequence[int]], config: AggregatorConfig | N
   components = {name: component(name, cfg, head_kwargs) for name in (AGGREGATOR, *heads)}
   missing, unexpected, misshaped, counts = [], [], [], {}
   for name, make in components.items():
-    prefix = name + "."
+    prefix = name + '.'
     module = abstract(make)
     try:
       keymap.apply_rules(_strip(shapes, prefix), rules_for(module), param_shapes(module), shapes_only=True)
     except keymap.KeyMappingError as e:
-      missing += [f"{name}: {m}" for m in e.missing]
+      missing += [f'{name}: {m}' for m in e.missing]
       unexpected += [prefix + u for u in e.unexpected]
       misshaped += [prefix + m for m in e.misshaped]
     counts[name] = sum(int(np.prod(s)) for s in param_shapes(module).values())
-  owned = tuple(n + "." for n in components)
+  owned = tuple(n + '.' for n in components)
   rest = [k for k in shapes if not k.startswith(owned)]
   unexpected += [k for k in rest if not k.startswith(SKIPPABLE_PREFIXES)]
-  counts["skipped"] = sum(int(np.prod(shapes[k])) for k in rest if k.startswith(SKIPPABLE_PREFIXES))
+  counts['skipped'] = sum(int(np.prod(shapes[k])) for k in rest if k.startswith(SKIPPABLE_PREFIXES))
   if missing or unexpected or misshaped:
     raise keymap.KeyMappingError(missing, unexpected, misshaped)
   return counts
@@ -143,23 +144,23 @@ def convert_checkpoint(checkpoint, output, *, config=None, heads: Sequence[str] 
 
   output = pathlib.Path(output).absolute()
   if output.exists() and any(output.iterdir()) and not overwrite:
-    raise FileExistsError(f"{output} is not empty (pass overwrite=True / --overwrite)")
+    raise FileExistsError(f'{output} is not empty (pass overwrite=True / --overwrite)')
   if head_kwargs is None and config is not None and not isinstance(config, AggregatorConfig):
-    head_kwargs = json.loads(pathlib.Path(config).read_text()).get("heads")
+    head_kwargs = json.loads(pathlib.Path(config).read_text()).get('heads')
   known = {**HEADS, **(head_kwargs or {})}
-  head_kwargs = {h: {k: v for k, v in known[h].items() if k != "dim_in"} for h in heads}
+  head_kwargs = {h: {k: v for k, v in known[h].items() if k != 'dim_in'} for h in heads}
   cfg = _resolve_config(config, lambda: torch_io.read_shapes(checkpoint))
   check_keys(torch_io.read_shapes(checkpoint), cfg, heads, head_kwargs)
   output.mkdir(parents=True, exist_ok=True)
   ckptr = ocp.StandardCheckpointer()
   for name in (AGGREGATOR, *heads):  # one component in memory at a time
     module = abstract(component(name, cfg, head_kwargs))
-    tensors = _strip(torch_io.read_state_dict(checkpoint, name + "."), name + ".")
+    tensors = _strip(torch_io.read_state_dict(checkpoint, name + '.'), name + '.')
     arrays = keymap.apply_rules(tensors, rules_for(module), param_shapes(module))
     del tensors
     ckptr.save(output / name, _nest(arrays), force=overwrite)
     ckptr.wait_until_finished()
-  meta = {"aggregator": cfg.to_dict(), "heads": head_kwargs, "source": str(checkpoint)}
+  meta = {'aggregator': cfg.to_dict(), 'heads': head_kwargs, 'source': str(checkpoint)}
   (output / CONFIG_FILE).write_text(json.dumps(meta, indent=1))
   return output
 
@@ -196,8 +197,8 @@ def restore_component(directory, name: str, shapes: Mapping[keymap.Path, Sequenc
 
   item = pathlib.Path(directory).absolute() / name
   if not item.is_dir():
-    raise FileNotFoundError(f"{item}: component {name!r} was not converted")
-  dev = jax.sharding.SingleDeviceSharding(jax.devices("cpu")[0])
+    raise FileNotFoundError(f'{item}: component {name!r} was not converted')
+  dev = jax.sharding.SingleDeviceSharding(jax.devices('cpu')[0])
   target = _nest({p: jax.ShapeDtypeStruct(tuple(s), jnp.float32, sharding=dev) for p, s in shapes.items()})
   return _flatten(ocp.StandardCheckpointer().restore(item, target))
 
@@ -236,10 +237,10 @@ def load_aggregator(checkpoint, config=None, *, dtype=jnp.float32, remat: bool =
   config = _resolve_config(config, lambda: torch_io.read_shapes(checkpoint))
   # Abstract construction (no random init): the strict load fills every param.
   model = nnx.eval_shape(lambda: Aggregator(config, dtype=dtype, remat=remat, rngs=nnx.Rngs(0)))
-  return load_weights(model, checkpoint, AGGREGATOR + ".")
+  return load_weights(model, checkpoint, AGGREGATOR + '.')
 
 
-def load_dino_encoder(checkpoint, config=None, *, prefix: str = "", dtype=jnp.float32,
+def load_dino_encoder(checkpoint, config=None, *, prefix: str = '', dtype=jnp.float32,
                       remat: bool = False) -> DinoEncoder:
   """A per-view DinoEncoder from a torch file: a standalone DINOv2 state_dict (prefix "") or a VGGT checkpoint
   (prefix "aggregator.patch_embed."); config: AggregatorConfig, json path, or None = from tensor shapes."""
@@ -254,21 +255,21 @@ def load_dino_encoder(checkpoint, config=None, *, prefix: str = "", dtype=jnp.fl
 def _restore_sub(module, directory, prefix: str, strict: bool):
   """Params of `module` from component/sub-path `prefix` of a converted DIR."""
   meta = json.loads((pathlib.Path(directory) / CONFIG_FILE).read_text())
-  names = (AGGREGATOR, *meta["heads"])
-  name = max((n for n in names if (prefix + ".").startswith(n + ".")), key=len, default=None)
+  names = (AGGREGATOR, *meta['heads'])
+  name = max((n for n in names if (prefix + '.').startswith(n + '.')), key=len, default=None)
   if name is None:
-    raise FileNotFoundError(f"{directory} has no component for prefix {prefix!r} (converted: {list(names)})")
-  rest = prefix[len(name):].strip(".")
+    raise FileNotFoundError(f'{directory} has no component for prefix {prefix!r} (converted: {list(names)})')
+  rest = prefix[len(name):].strip('.')
   sub = keymap.parse_path(rest) if rest else ()
   want = param_shapes(module)
   cfg = AggregatorConfig.from_dict(meta[AGGREGATOR])
-  full = param_shapes(abstract(component(name, cfg, meta["heads"])))
+  full = param_shapes(abstract(component(name, cfg, meta['heads'])))
   stored = restore_component(directory, name, full)
   stored = {p[len(sub):]: a for p, a in stored.items() if p[:len(sub)] == sub}
   if isinstance(module, DinoEncoder):
-    stored = {("patch_embed", *p): a for p, a in stored.items()}  # it holds the ViT at .patch_embed
+    stored = {('patch_embed', *p): a for p, a in stored.items()}  # it holds the ViT at .patch_embed
   missing = [keymap.path_str(p) for p in want if p not in stored]
-  misshaped = [f"{keymap.path_str(p)}: {stored[p].shape} stored, model wants {s}" for p, s in want.items()
+  misshaped = [f'{keymap.path_str(p)}: {stored[p].shape} stored, model wants {s}' for p, s in want.items()
                if p in stored and tuple(stored[p].shape) != s]
   unexpected = [keymap.path_str(p) for p in stored if p not in want] if strict else []
   if missing or misshaped or unexpected:

@@ -19,8 +19,8 @@ def interpolate_pos_embed(pos_embed: jax.Array, grid_hw: tuple[int, int], image_
     return pos_embed
   m = math.isqrt(n)
   if m * m != n:
-    raise ValueError(f"pos_embed has {n} patch entries, not a square grid")
+    raise ValueError(f'pos_embed has {n} patch entries, not a square grid')
   cls_pos, patch_pos = pos_embed[:, :1], pos_embed[0, 1:].astype(jnp.float32)
   c = patch_pos.shape[-1]
-  grid = jax.image.resize(patch_pos.reshape(m, m, c), (hp, wp, c), method="cubic", antialias=True)
+  grid = jax.image.resize(patch_pos.reshape(m, m, c), (hp, wp, c), method='cubic', antialias=True)
   return jnp.concatenate([cls_pos.astype(jnp.float32), grid.reshape(1, hp * wp, c)], axis=1)

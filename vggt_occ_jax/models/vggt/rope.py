@@ -14,7 +14,7 @@ import numpy as np
 def token_positions(grid_hw: tuple[int, int], num_special: int) -> np.ndarray:
   """(y, x) positions [num_special + hp*wp, 2] int32: specials (0, 0), patches row-major from (1, 1)."""
   hp, wp = grid_hw
-  yy, xx = np.meshgrid(np.arange(hp), np.arange(wp), indexing="ij")
+  yy, xx = np.meshgrid(np.arange(hp), np.arange(wp), indexing='ij')
   patches = np.stack([yy.ravel(), xx.ravel()], -1) + 1
   return np.concatenate([np.zeros((num_special, 2), np.int64), patches]).astype(np.int32)
 
