@@ -72,7 +72,7 @@ def main(argv):
   rows = {f'VGGT-Occ (EMA, step {int(result["run"].state.step)})': val}
   if cfg.data.kind == 'synthetic':
     rows['per-voxel class prior'] = prior.prior_metrics(cfg.data, 'val', progress=_PROGRESS.value)
-  print(f'\nval ({val["num_samples"]} samples, T={val["num_frames"]}):\n{results_table(rows)}')
+  print(f'\nval ({val["num_samples"]} samples, T={val["num_frames"]}):\n{results_table(rows, cfg.data.label_space)}')
   if len(rows) == 2:
     base = rows['per-voxel class prior']
     print(f'model - prior: IoU {100 * (val["iou"] - base["iou"]):+.2f}  mIoU {100 * (val["miou"] - base["miou"]):+.2f}'

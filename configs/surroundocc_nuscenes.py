@@ -15,6 +15,8 @@ unknown there is an error); `synthetic_tiny.py` only overrides values.
 import ml_collections
 from ml_collections import config_dict
 
+from configs import label_spaces
+
 # SurroundOcc-nuScenes has 28130 training samples: 20 epochs at 36 per optimizer step (drop remainder).
 TRAIN_SAMPLES = 28130
 EPOCHS = 20
@@ -28,7 +30,7 @@ def get_config() -> ml_collections.ConfigDict:
   config.workdir = 'runs/surroundocc_nuscenes'
 
   data = config.data = ml_collections.ConfigDict()
-  data.kind = 'surroundocc'  # 'synthetic' | 'surroundocc'
+  data.kind = 'surroundocc'  # 'synthetic' | 'surroundocc' | 'occ3d'
   data.root = 'data/nuscenes'
   data.train_info = 'data/nuscenes_infos_train.pkl'
   data.val_info = 'data/nuscenes_infos_val.pkl'
@@ -55,10 +57,11 @@ def get_config() -> ml_collections.ConfigDict:
   data.synthetic.max_slope_deg = 1.0
   data.synthetic.jpeg_quality = 95
   data.synthetic.workers = 8
+  data.label_space = label_spaces.surroundocc()  # classes, free / ignore labels, colours, GT layout and metric
 
   model = config.model = ml_collections.ConfigDict()
   model.dtype = 'bfloat16'  # compute dtype; params stay float32
-  model.num_classes = 17
+  model.num_classes = data.label_space.get_ref('num_classes')
   enc = model.encoder = ml_collections.ConfigDict()
   enc.kind = 'vggt'  # 'vggt' | 'dinov2' (Table 5 ablation)
   # VGGT-1B's aggregator (AggregatorConfig: the official constructor's arguments plus its DINOv2 ViT's).

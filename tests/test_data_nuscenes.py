@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 from conftest import Found, find, fixture_params, fixtures_dir
 
+from configs import surroundocc_nuscenes
+from vggt_occ_jax import config
 from vggt_occ_jax.config import AugmentConfig
 from vggt_occ_jax.data import augment, rig, surroundocc
 
@@ -21,10 +23,11 @@ GRID = (200, 200, 16)
 PC_RANGE = (-50.0, -50.0, -5.0, 50.0, 50.0, 3.0)
 # float32 K / lidar2cam (what the batch holds) projected in float64: the reference's own f32 check is 3e-4 px.
 TOL_PX = 1e-3
+SPACE = config.parse(surroundocc_nuscenes.get_config()).data.label_space
 
 
 def _source(demo, image_hw, num_frames=1):
-  return surroundocc.SurroundOccSource(str(demo), str(next(demo.glob('*.pkl'))), image_hw, GRID,
+  return surroundocc.SurroundOccSource(str(demo), str(next(demo.glob('*.pkl'))), image_hw, GRID, SPACE,
                                        num_frames=num_frames, with_labels=False)
 
 
@@ -156,6 +159,6 @@ def test_projection_after_zoom_and_random_augmentation(demo):
 
 def test_demo_has_no_gt_and_labels_on_fails_naming_the_file(demo):
   root, _, _ = demo
-  src = surroundocc.SurroundOccSource(str(root), str(next(root.glob('*.pkl'))), (378, 672), GRID)
+  src = surroundocc.SurroundOccSource(str(root), str(next(root.glob('*.pkl'))), (378, 672), GRID, SPACE)
   with pytest.raises(surroundocc.SampleError, match=r'sample 0 .*\.npy: missing occupancy file'):
     src[0]

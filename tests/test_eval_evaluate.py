@@ -6,10 +6,13 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from configs import synthetic_tiny
+from vggt_occ_jax import config
 from vggt_occ_jax.train import evaluate as ev
 
 GRID = (4, 4, 2)
 NUM = 5
+SPACE = config.parse(synthetic_tiny.get_config()).data.label_space  # SurroundOcc's
 
 
 class TablePredictor(nnx.Module):
@@ -61,12 +64,12 @@ def setup():
   pred, gt = _data(np.random.default_rng(0))
   model = TablePredictor(pred)
   graphdef, _ = ev.eval_graph_and_state(model)
-  return pred, gt, model, ev.make_eval_step(graphdef)
+  return pred, gt, model, ev.make_eval_step(graphdef, SPACE)
 
 
 def test_evaluate_counts_a_known_prediction(setup):
   pred, gt, model, step = setup
-  res = ev.evaluate(model, _batches(gt, 2), eval_step=step, progress=False)
+  res = ev.evaluate(model, _batches(gt, 2), SPACE, eval_step=step, progress=False)
   counts = _hand_counts(pred, gt)
   np.testing.assert_array_equal(np.asarray(res['counts']), counts)
   assert res['num_samples'] == NUM and res['num_frames'] == 1
@@ -79,9 +82,9 @@ def test_evaluate_counts_a_known_prediction(setup):
 def test_evaluate_flushes_int32_counts_and_stops_at_num_batches(setup, monkeypatch):
   pred, gt, model, step = setup
   monkeypatch.setattr(ev, 'INT32_MAX', 2 * int(np.prod(GRID)))  # forces a host flush every second batch
-  res = ev.evaluate(model, _batches(gt, 1), eval_step=step, progress=False)
+  res = ev.evaluate(model, _batches(gt, 1), SPACE, eval_step=step, progress=False)
   np.testing.assert_array_equal(np.asarray(res['counts']), _hand_counts(pred, gt))
-  res = ev.evaluate(model, _batches(gt, 1), num_batches=3, eval_step=step, progress=False)
+  res = ev.evaluate(model, _batches(gt, 1), SPACE, num_batches=3, eval_step=step, progress=False)
   np.testing.assert_array_equal(np.asarray(res['counts']), _hand_counts(pred[:3], gt[:3]))
 
 

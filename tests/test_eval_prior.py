@@ -18,17 +18,23 @@ def _toy_labels():
 
 
 def test_prior_equals_hand_count():
-  counts = prior.label_counts(_toy_labels())
+  counts = prior.label_counts(_toy_labels(), 17, 255)
   assert counts.shape == (2, 1, 2, 17)
   # voxel (0,0,0): 3,3,4 -> 3; (0,0,1): 0,5,5 -> 5; (1,0,0): all ignored -> 0 (free); (1,0,1): 7,7,0 -> 7.
   assert counts[0, 0, 0, 3] == 2 and counts[0, 0, 0, 4] == 1 and counts[0, 0, 0].sum() == 3
   assert counts[1, 0, 0].sum() == 0
-  np.testing.assert_array_equal(prior.prior_from_counts(counts), np.array([[[3, 5]], [[0, 7]]], np.uint8))
+  np.testing.assert_array_equal(prior.prior_from_counts(counts, 0), np.array([[[3, 5]], [[0, 7]]], np.uint8))
 
 
 def test_prior_ties_go_to_the_lowest_label():
-  counts = prior.label_counts([np.array([[[[2, 9]]], [[[9, 2]]]], np.uint8)])  # [2,1,1,2]
-  np.testing.assert_array_equal(prior.prior_from_counts(counts), np.array([[[2, 2]]], np.uint8))
+  counts = prior.label_counts([np.array([[[[2, 9]]], [[[9, 2]]]], np.uint8)], 17, 255)  # [2,1,1,2]
+  np.testing.assert_array_equal(prior.prior_from_counts(counts, 0), np.array([[[2, 2]]], np.uint8))
+
+
+def test_prior_ties_with_free_go_to_free():
+  """Occ3D's free is the last label (17): a tie with it, or a voxel never labelled, is free, not `others` (0)."""
+  counts = prior.label_counts([np.array([[[[0, 17, 255]]], [[[17, 3, 255]]]], np.uint8)], 18, 255)  # [2,1,1,3]
+  np.testing.assert_array_equal(prior.prior_from_counts(counts, 17), np.array([[[17, 17, 17]]], np.uint8))
 
 
 def test_class_prior_is_cached_and_evaluated(tmp_path, monkeypatch):
@@ -36,7 +42,8 @@ def test_class_prior_is_cached_and_evaluated(tmp_path, monkeypatch):
 
   def fake_split_labels(data_cfg, split, **kw):
     calls.append(split)
-    return iter(_toy_labels() if split == 'train' else [np.array([[[[3, 5]], [[7, 7]]]], np.uint8)])
+    labels = _toy_labels() if split == 'train' else [np.array([[[[3, 5]], [[7, 7]]]], np.uint8)]
+    return iter([dict(occ=occ) for occ in labels])
 
   monkeypatch.setattr(prior, 'split_labels', fake_split_labels)
   cfg = dataclasses.replace(config.parse(synthetic_tiny.get_config()).data, root=str(tmp_path), train_info='t.pkl',

@@ -6,15 +6,18 @@ import numpy as np
 import pytest
 from conftest import fixture_params, occ_fixtures
 
+from configs import synthetic_tiny
+from vggt_occ_jax import config
 from vggt_occ_jax import metrics as metrics_lib
+from vggt_occ_jax.train.evaluate import results_table
 
-_counts = jax.jit(metrics_lib.confusion_counts)
+_counts = jax.jit(lambda p, g: metrics_lib.confusion_counts(p, g, 17, 255))
 
 
 @pytest.mark.parametrize('path', fixture_params(occ_fixtures('metrics')))
 def test_metrics_match_fixture(path):
   d = np.load(path)
-  metrics = metrics_lib.OccMetrics()
+  metrics = metrics_lib.OccMetrics(17, 255)
   for s in range(d['gt'].shape[0]):
     counts = np.asarray(_counts(jnp.asarray(d['pred'][s]), jnp.asarray(d['gt'][s])))
     np.testing.assert_array_equal(counts, d['per_sample_scores'][s])
@@ -37,7 +40,7 @@ def test_streaming_batched_update_equals_per_sample():
   rng = np.random.default_rng(0)
   gt = rng.choice([0, 1, 2, 5, 255], size=(3, 6, 6, 2)).astype(np.uint8)
   pred = rng.integers(0, 17, size=gt.shape)
-  a, b = metrics_lib.OccMetrics(), metrics_lib.OccMetrics()
+  a, b = metrics_lib.OccMetrics(17, 255), metrics_lib.OccMetrics(17, 255)
   a.update(pred, gt)
   for s in range(3):
     b.update(pred[s:s + 1], gt[s:s + 1])
@@ -50,7 +53,7 @@ def test_absent_class_conventions_and_table():
   pred = np.zeros_like(gt)
   pred[0, :2] = 1
   pred[0, 3, 3, 1] = 2        # class 2 predicted, never in GT
-  m = metrics_lib.OccMetrics()
+  m = metrics_lib.OccMetrics(17, 255)
   m.update(pred, gt)
   s = m.compute()
   assert s['per_class'][0] == 1.0 and s['per_class'][1] == 0.0 and np.isnan(s['per_class'][2])
@@ -58,6 +61,7 @@ def test_absent_class_conventions_and_table():
   g = m.compute('gaussrender')
   assert g['per_class'][1] == 1.0 and g['per_class'][2] == 1.0
   np.testing.assert_allclose(g['miou'], 1.0)
-  table = m.table('gaussrender').splitlines()
+  space = config.parse(synthetic_tiny.get_config()).data.label_space
+  table = results_table({'x': dict(g, per_class=list(g['per_class']))}, space).splitlines()
   assert len(table) == 3 and table[0].split('|')[4].strip() == 'barrier'
   assert table[0].split('|')[-2].strip() == 'vegetation'

@@ -93,7 +93,8 @@ def toy_task(frozen_encoder: bool = False) -> loop.Task:
 
   trainable = (lambda cfg: nnx.Not(nnx.PathContains('encoder'))) if frozen_encoder else (lambda cfg: nnx.Param)
   return loop.Task(make_model=lambda cfg, rngs: ToyOcc(rngs=rngs), trainable=trainable,
-                   objective=lambda cfg: step_lib.occupancy_objective(cfg.train), train_data=train_data)
+                   objective=lambda cfg: step_lib.occupancy_objective(cfg.train, cfg.data.label_space),
+                   train_data=train_data)
 
 
 def read_losses(workdir: str) -> dict[int, float]:

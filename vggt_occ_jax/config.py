@@ -54,10 +54,49 @@ class SyntheticConfig:
   workers: int  # generator processes (at most the CPU count)
 
 
+BENCHMARKS = ('surroundocc', 'occ3d')
+
+
+@dataclasses.dataclass(frozen=True)
+class LabelSpaceConfig:
+  """The labels of a benchmark (presets in configs/label_spaces.py): label k is class_names[k] drawn in colors[k].
+
+  `free` is the empty-space label (geo_scal's empty class, the multiscale rule's free, the BEV background),
+  `ignore` the label no loss or metric counts (noise, unknown, masked out). `name` selects the GT layout and
+  metric: 'surroundocc' (IoU + mIoU over the non-free classes) or 'occ3d' (the challenge's mIoU over every
+  non-free class on the camera-visible voxels).
+  """
+  name: str
+  num_classes: int
+  class_names: tuple[str, ...]
+  colors: tuple[str, ...]  # 'RRGGBB' per label
+  free: int
+  ignore: int
+
+  def __post_init__(self):
+    _choice('config.data.label_space.name', self.name, BENCHMARKS)
+    where = 'config.data.label_space'
+    if len(self.class_names) != self.num_classes or len(self.colors) != self.num_classes:
+      raise ConfigError(f'{where}: num_classes={self.num_classes} but {len(self.class_names)} class_names and '
+                        f'{len(self.colors)} colors')
+    if not 0 <= self.free < self.num_classes:
+      raise ConfigError(f'{where}.free={self.free} is not a label in 0..{self.num_classes - 1}')
+    if not self.num_classes <= self.ignore <= 255:
+      raise ConfigError(f'{where}.ignore={self.ignore} must be in {self.num_classes}..255 (labels are uint8)')
+    for c in self.colors:
+      if len(c) != 6 or any(ch not in '0123456789abcdefABCDEF' for ch in c):
+        raise ConfigError(f'{where}.colors: {c!r} is not an RRGGBB hex colour')
+
+  @property
+  def occupied(self) -> tuple[int, ...]:
+    """The labels other than free (the classes of the mIoU), in label order."""
+    return tuple(k for k in range(self.num_classes) if k != self.free)
+
+
 @dataclasses.dataclass(frozen=True)
 class DataConfig:
   """Where the samples come from and how they are read (data/pipeline.py, data/surroundocc.py)."""
-  kind: str  # 'synthetic' | 'surroundocc'
+  kind: str  # 'synthetic' (generated, in label_space.name's layout) | 'surroundocc' | 'occ3d'
   root: str
   train_info: str
   val_info: str
@@ -74,9 +113,18 @@ class DataConfig:
   with_labels: bool
   occ_root: str | None  # GT .npy folder (None: each info's occ_path)
   synthetic: SyntheticConfig
+  label_space: LabelSpaceConfig
 
   def __post_init__(self):
-    _choice('config.data.kind', self.kind, ('synthetic', 'surroundocc'))
+    _choice('config.data.kind', self.kind, ('synthetic', *BENCHMARKS))
+    if self.kind != 'synthetic' and self.kind != self.label_space.name:
+      raise ConfigError(f'config.data.kind={self.kind!r} reads {self.kind} labels, but '
+                        f'config.data.label_space.name={self.label_space.name!r}')
+
+  @property
+  def voxel_size(self) -> tuple[float, float, float]:
+    """Metres per voxel of the finest grid along x, y, z."""
+    return tuple((self.pc_range[a + 3] - self.pc_range[a]) / self.grid_size[a] for a in range(3))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,6 +242,11 @@ class Config:
   model: ModelConfig
   train: TrainConfig
   mesh: MeshConfig
+
+  def __post_init__(self):
+    if self.model.num_classes != self.data.label_space.num_classes:
+      raise ConfigError(f'config.model.num_classes={self.model.num_classes} but config.data.label_space has '
+                        f'{self.data.label_space.num_classes} labels')
 
 
 def _plain(value):

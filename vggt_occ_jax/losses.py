@@ -1,7 +1,9 @@
 """Occupancy losses, numerically as SurroundOcc / MonoScene / Berman's Lovasz code (channel-last).
 
-Logits are ``[B, X, Y, Z, C]`` (C = 17: 0 free, 1..16 classes), labels ``[B, X, Y, Z]`` integer with
-255 = ignore. Every loss is a mean over the whole batch (no per-image averaging), computed in float32.
+Logits are ``[B, X, Y, Z, C]``, labels ``[B, X, Y, Z]`` integer in 0..C-1 or ``ignore``. SurroundOcc's label
+space (C = 17, 0 free, 255 ignore) is the default of every function; the train step passes the run's label space
+(`config.LabelSpaceConfig`: e.g. Occ3D's C = 18 with 17 free). Every loss is a mean over the whole batch (no
+per-image averaging), computed in float32.
 
 Degenerate inputs (differences from the reference, which returns NaN or raises there):
 - no valid (non-255) voxel: every loss is 0 (torch: 0/0 = NaN);
@@ -79,13 +81,13 @@ def sem_scal_loss(logits, labels, *, ignore_index=IGNORE):
   return _safe_div(loss_c.sum(), count.astype(jnp.float32), count > 0)
 
 
-def geo_scal_loss(logits, labels, *, ignore_index=IGNORE):
-  """SurroundOcc ``geo_scal_loss(semantic=True)``: occupied = 1 - softmax[..., 0]; -log P - log R - log S."""
+def geo_scal_loss(logits, labels, *, ignore_index=IGNORE, free: int = 0):
+  """SurroundOcc ``geo_scal_loss(semantic=True)``: occupied = 1 - softmax[..., free]; -log P - log R - log S."""
   x, y = _flatten(logits, labels)
   valid = (y != ignore_index).astype(jnp.float32)
-  empty = jax.nn.softmax(x, axis=-1)[:, 0]
+  empty = jax.nn.softmax(x, axis=-1)[:, free]
   occ = (1.0 - empty) * valid
-  n = (y != 0).astype(jnp.float32) * valid
+  n = (y != free).astype(jnp.float32) * valid
   n_occ, n_free = n.sum(), (valid * (1.0 - n)).sum()
   inter = (n * occ).sum()
   has_occ, has_free = n_occ > 0, n_free > 0
@@ -168,12 +170,13 @@ def lovasz_softmax(logits, labels, *, classes='present', ignore=IGNORE, from_pro
   return _safe_div(jnp.where(present, loss_c, 0.0).sum(), count, count > 0)
 
 
-def multiscale_labels(occ, ratio: int):
+def multiscale_labels(occ, ratio: int, *, free: int = 0):
   """SurroundOcc ``multiscale_supervision`` from dense labels: [B,X,Y,Z] -> [B,X/r,Y/r,Z/r] (same dtype).
 
-  The coarse label is the label of the non-free child (1..16 or 255) with the largest fine linear index
-  x*Y*Z + y*Z + z (the reference's last-written row); a coarse voxel with only free children is 0.
-  Within a block that index order is the C order of the (dx, dy, dz) offsets, so it is a reshape + argmax.
+  The coarse label is the label of the non-free child (any label but ``free``, ignore included) with the
+  largest fine linear index x*Y*Z + y*Z + z (the reference's last-written row); a coarse voxel with only free
+  children is ``free``. Within a block that index order is the C order of the (dx, dy, dz) offsets, so it is a
+  reshape + argmax.
   """
   if ratio == 1:
     return occ
@@ -183,34 +186,37 @@ def multiscale_labels(occ, ratio: int):
     raise ValueError(f'grid {occ.shape[1:]} not divisible by ratio {r}')
   blocks = occ.reshape(b, x // r, r, y // r, r, z // r, r).transpose(0, 1, 3, 5, 2, 4, 6)
   blocks = blocks.reshape(b, x // r, y // r, z // r, r ** 3)
-  rank = jnp.where(blocks != 0, jnp.arange(1, r ** 3 + 1, dtype=jnp.int32), 0)
+  rank = jnp.where(blocks != free, jnp.arange(1, r ** 3 + 1, dtype=jnp.int32), 0)
   idx = jnp.argmax(rank, axis=-1)
   lab = jnp.take_along_axis(blocks, idx[..., None], -1)[..., 0]
-  return jnp.where(rank.max(-1) > 0, lab, jnp.zeros_like(lab))
+  return jnp.where(rank.max(-1) > 0, lab, jnp.full_like(lab, free))
 
 
 TERMS = ('ce', 'sem_scal', 'geo_scal', 'lovasz')
 
 
 def scale_loss(logits, labels, *, terms: Sequence[str] = TERMS, label_smoothing=0.1, class_weights=None,
-               lovasz_groups: int = 1):
+               lovasz_groups: int = 1, free: int = 0, ignore: int = IGNORE):
   """One scale's terms, unweighted: dict term -> scalar (Lovasz over ``lovasz_groups`` batch groups)."""
   fns = dict(
-      ce=lambda: cross_entropy(logits, labels, class_weights=class_weights, label_smoothing=label_smoothing),
-      sem_scal=lambda: sem_scal_loss(logits, labels),
-      geo_scal=lambda: geo_scal_loss(logits, labels),
-      lovasz=lambda: lovasz_softmax(logits, labels, groups=lovasz_groups),
+      ce=lambda: cross_entropy(logits, labels, class_weights=class_weights, label_smoothing=label_smoothing,
+                               ignore_index=ignore),
+      sem_scal=lambda: sem_scal_loss(logits, labels, ignore_index=ignore),
+      geo_scal=lambda: geo_scal_loss(logits, labels, ignore_index=ignore, free=free),
+      lovasz=lambda: lovasz_softmax(logits, labels, ignore=ignore, groups=lovasz_groups),
   )
   return {t: fns[t]() for t in terms}
 
 
 def occupancy_loss(logits_list, occ, *, scale_weights=(0.5, 0.75, 1.0), label_smoothing=0.1,
-                   class_weights=None, terms: Sequence[str] = TERMS, lovasz_groups: int = 1):
+                   class_weights=None, terms: Sequence[str] = TERMS, lovasz_groups: int = 1, free: int = 0,
+                   ignore: int = IGNORE):
   """The paper's deep-supervised loss: sum_s w_s * (CE_ls + sem_scal + geo_scal + Lovasz) at scale s.
 
-  logits_list: per scale [B,X_s,Y_s,Z_s,C], coarse to fine; occ: finest labels [B,X,Y,Z] (0 free, 255
-  ignore). Scale s is supervised with ``multiscale_labels(occ, X // X_s)``. With ``terms=('ce',
-  'sem_scal', 'geo_scal')``, ``label_smoothing=0`` and weights 0.5**(L-1-s) this is SurroundOcc's OccHead.loss.
+  logits_list: per scale [B,X_s,Y_s,Z_s,C], coarse to fine; occ: finest labels [B,X,Y,Z] (``free`` empty,
+  ``ignore`` not counted). Scale s is supervised with ``multiscale_labels(occ, X // X_s, free=free)``. With
+  ``terms=('ce', 'sem_scal', 'geo_scal')``, ``label_smoothing=0`` and weights 0.5**(L-1-s) this is SurroundOcc's
+  OccHead.loss.
   lovasz_groups: see ``lovasz_softmax(groups=...)`` (1: one Lovasz over the whole batch).
   Returns (total, dict): ``<term>`` = weighted sum over scales, ``scale<s>`` = weighted total of scale s.
   """
@@ -219,9 +225,9 @@ def occupancy_loss(logits_list, occ, *, scale_weights=(0.5, 0.75, 1.0), label_sm
   out = {t: jnp.zeros((), jnp.float32) for t in terms}
   total = jnp.zeros((), jnp.float32)
   for s, (logits, w) in enumerate(zip(logits_list, scale_weights)):
-    labels = multiscale_labels(occ, occ.shape[1] // logits.shape[1])
+    labels = multiscale_labels(occ, occ.shape[1] // logits.shape[1], free=free)
     parts = scale_loss(logits, labels, terms=terms, label_smoothing=label_smoothing,
-                       class_weights=class_weights, lovasz_groups=lovasz_groups)
+                       class_weights=class_weights, lovasz_groups=lovasz_groups, free=free, ignore=ignore)
     scale_total = w * sum(parts.values())
     out[f'scale{s}'] = scale_total
     for t in terms:

@@ -1,9 +1,15 @@
-"""SurroundOcc's occupancy metrics: summed count triples over a dataset, geometry IoU, per-class IoU, mIoU.
+"""Occupancy metrics of the two benchmarks, streaming over a split (counts summed, ratios at the end).
 
-Counts follow ``evaluation_semantic``: over voxels with gt != 255, row 0 = geometry
-[#(gt!=0 & pred!=0), #gt!=0, #pred!=0], row j = [#(gt==j & pred==j), #gt==j, #pred==j] for j = 1..16.
-IoU_j = tp / (gt + pred - tp) on counts summed over the whole dataset (SurroundOcc's mean of per-sample
-triples is the same ratio).
+SurroundOcc (``evaluation_semantic``, SurroundOcc@419bf5b): count triples over voxels with gt != ignore,
+row 0 = geometry [#(gt!=0 & pred!=0), #gt!=0, #pred!=0], row j = [#(gt==j & pred==j), #gt==j, #pred==j] for
+j = 1..C-1. IoU_j = tp / (gt + pred - tp) on counts summed over the whole dataset (SurroundOcc's mean of
+per-sample triples is the same ratio).
+
+Occ3D-nuScenes (``Metric_mIoU``, CVPR2023-3D-Occupancy-Prediction@4781df9): a C x C confusion matrix (rows gt,
+columns pred) over the voxels a mask selects (the camera mask, the LiDAR mask, or all) with 0 <= gt < C, summed
+over the split; per-class IoU = diag / (row sum + column sum - diag), mIoU = nanmean over every class but free
+(``others`` included). The masks are booleans: the official evaluation casts them with ``.astype(bool)``
+(indexing with the uint8 array would select by position).
 """
 
 import dataclasses
@@ -12,25 +18,25 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-NUM_CLASSES = 17
-IGNORE = 255
-CLASS_NAMES = ('barrier', 'bicycle', 'bus', 'car', 'construction_vehicle', 'motorcycle', 'pedestrian',
-               'traffic_cone', 'trailer', 'truck', 'driveable_surface', 'other_flat', 'sidewalk', 'terrain',
-               'manmade', 'vegetation')
-# The paper's Table 1 column headers, in its order (= SurroundOcc label order 1..16).
-TABLE_HEADERS = ('barrier', 'bicycle', 'bus', 'car', 'const. veh.', 'motorcycle', 'pedestrian',
-                 'traffic cone', 'trailer', 'truck', 'drive. surf.', 'other flat', 'sidewalk', 'terrain',
-                 'manmade', 'vegetation')
+# The paper's Table 1 column headers for the class names that it abbreviates.
+HEADERS = {'construction_vehicle': 'const. veh.', 'traffic_cone': 'traffic cone', 'driveable_surface': 'drive. surf.',
+           'other_flat': 'other flat'}
+OCC3D_MASKS = ('camera', 'lidar', 'none')  # the official evaluation's use_image_mask / use_lidar_mask / neither
 
 
-def confusion_counts(pred, gt, num_classes: int = NUM_CLASSES):
-  """Jittable count triples. pred [...] int (0..C-1), gt [...] uint8 (0..C-1 or 255) -> [C, 3] int32.
+def header(name: str) -> str:
+  """A class's column header (the paper's abbreviation where it has one)."""
+  return HEADERS.get(name, name)
+
+
+def confusion_counts(pred, gt, num_classes: int, ignore: int):
+  """Jittable SurroundOcc count triples. pred [...] int (0..C-1), gt [...] uint8 (0..C-1 or ignore) -> [C, 3] int32.
 
   Sums over every leading axis (the batch included).
   """
   pred = pred.reshape(-1).astype(jnp.int32)
   gt = gt.reshape(-1).astype(jnp.int32)
-  valid = gt != IGNORE
+  valid = gt != ignore
   c = num_classes
   count = lambda m, lab: jnp.bincount(jnp.where(m, lab, c), length=c + 1)[:c]
   tp = count(valid & (gt == pred), gt)
@@ -62,8 +68,9 @@ def iou_from_counts(counts, convention: str = 'surroundocc'):
 
 @dataclasses.dataclass
 class OccMetrics:
-  """Streaming metrics: ``update`` with predictions and labels (or with counts), ``compute`` at the end."""
-  num_classes: int = NUM_CLASSES
+  """Streaming SurroundOcc metrics: ``update`` with predictions and labels (or with counts), ``compute`` at the end."""
+  num_classes: int
+  ignore: int
   convention: str = 'surroundocc'
   counts: np.ndarray = None
 
@@ -75,7 +82,8 @@ class OccMetrics:
 
   def update(self, pred, gt):
     """pred [B,X,Y,Z] int, gt [B,X,Y,Z] uint8."""
-    self.update_counts(_confusion_jit(jnp.asarray(pred), jnp.asarray(gt), num_classes=self.num_classes))
+    self.update_counts(_confusion_jit(jnp.asarray(pred), jnp.asarray(gt), num_classes=self.num_classes,
+                                      ignore=self.ignore))
 
   def update_counts(self, counts):
     """Add a [C,3] (or [..., C, 3]) count array, e.g. from ``confusion_counts`` inside an eval step."""
@@ -84,13 +92,72 @@ class OccMetrics:
   def compute(self, convention: str | None = None):
     return iou_from_counts(self.counts, convention or self.convention)
 
-  def table(self, convention: str | None = None, name: str = 'VGGT-Occ (ours)') -> str:
-    """Markdown row in the paper's Table 1 layout (percent, 2 decimals)."""
-    r = self.compute(convention)
-    head = ['Method', 'IoU', 'mIoU', *TABLE_HEADERS]
-    vals = [name] + [f'{100 * v:.2f}' for v in (r['iou'], r['miou'], *r['per_class'])]
-    lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head), '| ' + ' | '.join(vals) + ' |']
-    return '\n'.join(lines)
+
+def confusion_matrix(pred, gt, num_classes: int, mask=None):
+  """Jittable Occ3D confusion matrix: [C, C] int32, hist[g, p] = #voxels with gt g and prediction p.
+
+  pred [...] int, gt [...] uint8, mask [...] (any dtype, cast to bool; None: every voxel); voxels with gt
+  outside 0..C-1 (255) are not counted, as ``Metric_mIoU.hist_info``. Sums over every leading axis.
+  """
+  c = num_classes
+  pred = pred.reshape(-1).astype(jnp.int32)
+  gt = gt.reshape(-1).astype(jnp.int32)
+  keep = (gt >= 0) & (gt < c)
+  if mask is not None:
+    keep &= mask.reshape(-1).astype(bool)
+  flat = jnp.where(keep, gt * c + jnp.clip(pred, 0, c - 1), c * c)
+  return jnp.bincount(flat, length=c * c + 1)[:c * c].reshape(c, c).astype(jnp.int32)
 
 
-_confusion_jit = jax.jit(confusion_counts, static_argnames='num_classes')
+def iou_from_confusion(hist, free: int) -> dict:
+  """[C,C] confusion -> dict(miou, per_class [C] (free's too), iou) as float64 fractions.
+
+  miou: nanmean of the per-class IoU over every class but `free` (a class with zero union is NaN and left
+  out); iou: the geometry IoU of occupied (any label but free) against free.
+  """
+  hist = np.asarray(hist, np.float64)
+  tp = np.diag(hist)
+  with np.errstate(invalid='ignore', divide='ignore'):
+    per_class = tp / (hist.sum(1) + hist.sum(0) - tp)
+    occ = np.arange(len(hist)) != free
+    geo_tp = hist[np.ix_(occ, occ)].sum()
+    geo = geo_tp / (hist[occ].sum() + hist[:, occ].sum() - geo_tp)
+    miou = np.nanmean(per_class[occ]) if np.any(~np.isnan(per_class[occ])) else np.nan
+  return dict(miou=float(miou), per_class=per_class, iou=float(geo))
+
+
+@dataclasses.dataclass
+class Occ3DMetrics:
+  """Streaming Occ3D metrics, one confusion matrix per mask in OCC3D_MASKS (camera, lidar, none)."""
+  num_classes: int
+  free: int
+  hist: np.ndarray = None
+
+  def __post_init__(self):
+    self.reset()
+
+  def reset(self):
+    self.hist = np.zeros((len(OCC3D_MASKS), self.num_classes, self.num_classes), np.int64)
+
+  def update(self, pred, gt, mask_camera, mask_lidar):
+    """pred [B,X,Y,Z] int, gt [B,X,Y,Z] uint8, masks [B,X,Y,Z] (0/1 or bool)."""
+    self.update_hist(_occ3d_jit(jnp.asarray(pred), jnp.asarray(gt), jnp.asarray(mask_camera),
+                                jnp.asarray(mask_lidar), num_classes=self.num_classes))
+
+  def update_hist(self, hist):
+    """Add a [3, C, C] stack (camera, lidar, none) of confusion matrices, e.g. from ``occ3d_confusion``."""
+    self.hist += np.asarray(hist, np.int64).reshape(len(OCC3D_MASKS), self.num_classes, self.num_classes)
+
+  def compute(self, mask: str = 'camera') -> dict:
+    return iou_from_confusion(self.hist[OCC3D_MASKS.index(mask)], self.free)
+
+
+def occ3d_confusion(pred, gt, mask_camera, mask_lidar, num_classes: int):
+  """Jittable [3, C, C] confusion matrices over the camera mask, the LiDAR mask and every voxel."""
+  return jnp.stack([confusion_matrix(pred, gt, num_classes, mask_camera),
+                    confusion_matrix(pred, gt, num_classes, mask_lidar),
+                    confusion_matrix(pred, gt, num_classes)])
+
+
+_confusion_jit = jax.jit(confusion_counts, static_argnames=('num_classes', 'ignore'))
+_occ3d_jit = jax.jit(occ3d_confusion, static_argnames='num_classes')

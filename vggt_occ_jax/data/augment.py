@@ -13,7 +13,7 @@ Two kinds, so that images, cameras and labels always describe the same scene:
 import cv2
 import numpy as np
 
-from vggt_occ_jax.data import surroundocc
+MASK_KEYS = ('mask_camera', 'mask_lidar')  # Occ3D's visibility masks, resampled with the labels (0 where unknown)
 
 
 def bev_matrix(pc_range, flip_x=False, flip_y=False, angle=0.0) -> np.ndarray:
@@ -28,8 +28,8 @@ def bev_matrix(pc_range, flip_x=False, flip_y=False, angle=0.0) -> np.ndarray:
   return out
 
 
-def transform_labels(occ, a, pc_range) -> np.ndarray:
-  """Labels [X,Y,Z] of the world moved by `a` (from `bev_matrix`): nearest neighbour, 255 where unknown."""
+def transform_labels(occ, a, pc_range, fill: int = 255) -> np.ndarray:
+  """Labels [X,Y,Z] of the world moved by `a` (from `bev_matrix`): nearest neighbour, `fill` where unknown."""
   x, y, z = occ.shape
   lo, hi = np.asarray(pc_range[:3], np.float64), np.asarray(pc_range[3:], np.float64)
   vs = (hi - lo) / occ.shape
@@ -44,16 +44,20 @@ def transform_labels(occ, a, pc_range) -> np.ndarray:
   sj = np.floor((src[..., 1] - lo[1]) / vs[1]).astype(np.int64)
   inside = (si >= 0) & (si < x) & (sj >= 0) & (sj < y)
   out = occ[np.clip(si, 0, x - 1), np.clip(sj, 0, y - 1)]
-  out[~inside] = surroundocc.IGNORE
+  out[~inside] = fill
   return out
 
 
-def apply_bev(sample, a, pc_range) -> dict:
-  """The sample with its world moved by `a`: lidar2cam @ inv(a) for all S cameras, labels resampled."""
+def apply_bev(sample, a, pc_range, ignore: int = 255) -> dict:
+  """The sample with its world moved by `a`: lidar2cam @ inv(a) for all S cameras, labels resampled (`ignore`
+  where unknown), and so are the visibility masks (0 where unknown)."""
   out = dict(sample)
   out['lidar2cam'] = (sample['lidar2cam'].astype(np.float64) @ np.linalg.inv(a)).astype(np.float32)
   if 'occ' in sample:
-    out['occ'] = transform_labels(sample['occ'], a, pc_range)
+    out['occ'] = transform_labels(sample['occ'], a, pc_range, ignore)
+  for k in MASK_KEYS:
+    if k in sample:
+      out[k] = transform_labels(sample[k], a, pc_range, 0)
   return out
 
 
@@ -67,8 +71,9 @@ def zoom_camera(image, k, scale, offset):
   return out, np.array([[scale, 0, -ox], [0, scale, -oy], [0, 0, 1]]) @ k
 
 
-def random_augment(sample, rng: np.random.Generator, aug_cfg, pc_range) -> dict:
-  """Draws and applies the paper's augmentation. `aug_cfg`: flip (bool), rotate_deg, resize_max.
+def random_augment(sample, rng: np.random.Generator, aug_cfg, pc_range, ignore: int = 255) -> dict:
+  """Draws and applies the paper's augmentation. `aug_cfg`: flip (bool), rotate_deg, resize_max; `ignore`: the
+  label of voxels the rotation brings in from outside the grid.
 
   The draws happen in a fixed order, so a given rng state always gives the same augmentation.
   """
@@ -77,7 +82,7 @@ def random_augment(sample, rng: np.random.Generator, aug_cfg, pc_range) -> dict:
   s = len(sample['images'])
   scales = 1.0 + rng.uniform(0.0, aug_cfg.resize_max, s)
   fractions = rng.random((s, 2))
-  out = apply_bev(sample, bev_matrix(pc_range, flips[0], flips[1], angle), pc_range)
+  out = apply_bev(sample, bev_matrix(pc_range, flips[0], flips[1], angle), pc_range, ignore)
   h, w = sample['images'].shape[1:3]
   images, ks = [], []
   for img, k, sc, fr in zip(sample['images'], sample['intrinsics'], scales, fractions):

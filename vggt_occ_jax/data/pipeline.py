@@ -33,7 +33,7 @@ def info_path(data_cfg, split) -> str:
 
 def make_source(data_cfg, split) -> surroundocc.SurroundOccSource:
   return surroundocc.SurroundOccSource(
-    data_cfg.root, info_path(data_cfg, split), data_cfg.image_size, data_cfg.grid_size,
+    data_cfg.root, info_path(data_cfg, split), data_cfg.image_size, data_cfg.grid_size, data_cfg.label_space,
     num_frames=data_cfg.num_frames, with_labels=data_cfg.with_labels, occ_root=data_cfg.occ_root,
     skip_bad=data_cfg.skip_bad_samples)
 
@@ -41,11 +41,11 @@ def make_source(data_cfg, split) -> surroundocc.SurroundOccSource:
 class Augment(grain.transforms.RandomMap):
   """The paper's augmentation (`augment.random_augment`) on one sample, with grain's per-record rng."""
 
-  def __init__(self, aug_cfg, pc_range):
-    self.aug_cfg, self.pc_range = aug_cfg, tuple(pc_range)
+  def __init__(self, aug_cfg, pc_range, ignore):
+    self.aug_cfg, self.pc_range, self.ignore = aug_cfg, tuple(pc_range), ignore
 
   def random_map(self, element, rng):
-    return augment.random_augment(element, rng, self.aug_cfg, self.pc_range)
+    return augment.random_augment(element, rng, self.aug_cfg, self.pc_range, self.ignore)
 
 
 class DropSkipped(grain.transforms.Filter):
@@ -81,7 +81,7 @@ def make_loader(data_cfg, split: str, *, seed: int, shuffle: bool, num_epochs=No
   if data_cfg.skip_bad_samples:
     ops.append(DropSkipped())
   if augment_data and data_cfg.augment is not None:
-    ops.append(Augment(data_cfg.augment, data_cfg.pc_range))
+    ops.append(Augment(data_cfg.augment, data_cfg.pc_range, data_cfg.label_space.ignore))
   ops.append(grain.transforms.Batch(batch_size=per_batch, drop_remainder=drop_remainder))
   workers = data_cfg.num_workers if num_workers is None else num_workers
   if workers and not flags.FLAGS.is_parsed():  # grain's worker start reads absl flags (e.g. under pytest)

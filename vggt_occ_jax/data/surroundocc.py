@@ -5,7 +5,7 @@ A sample is a dict of numpy arrays:
   images     uint8   [S,H,W,3]  RGB at the model input size (H, W); S = T*6, current time's six cameras first
   intrinsics float32 [S,3,3]    K for (H, W)
   lidar2cam  float32 [S,4,4]    current LiDAR frame -> camera (column vectors)
-  occ        uint8   [X,Y,Z]    0 free, 1..16 classes, 255 ignore (noise); only with labels on
+  occ        uint8   [X,Y,Z]    0 free, 1..16 classes, label_space.ignore (noise); only with labels on
   index      int32   []         index of the sample in the (timestamp-sorted) info list
 Every defect of the input raises `SampleError` naming the sample and the file; with `skip_bad=True` the
 source logs it, counts it and returns None instead (the pipeline filters those out).
@@ -22,8 +22,6 @@ from vggt_occ_jax.data import rig
 from vggt_occ_jax.errors import BadFileError, UserError
 
 CAM_NAMES = rig.CAM_NAMES
-NUM_CLASSES = 17  # 0 free + 16 SurroundOcc classes
-IGNORE = 255
 
 log = logging.getLogger(__name__)
 
@@ -59,11 +57,11 @@ def load_infos(path) -> list:
     raise BadFileError(f'{path}: not a SurroundOcc info .pkl ({type(e).__name__}: {e})') from e
 
 
-def sparse_to_dense(sparse, grid_size) -> np.ndarray:
-  """[N,4] (x, y, z, label 0..16) -> uint8 [X,Y,Z]: unlisted 0 (free), label 0 (noise) -> 255.
+def sparse_to_dense(sparse, grid_size, num_classes: int, ignore: int) -> np.ndarray:
+  """[N,4] (x, y, z, label 0..C-1) -> uint8 [X,Y,Z]: unlisted 0 (free), label 0 (noise) -> `ignore`.
 
   Raises ValueError (with the reason) on a malformed array: wrong shape, non-integer values, indices outside
-  the grid, labels outside 0..16.
+  the grid, labels outside 0..C-1 (SurroundOcc: C = 17).
   """
   sparse = np.asarray(sparse)
   if sparse.ndim != 2 or sparse.shape[1] != 4:
@@ -78,19 +76,19 @@ def sparse_to_dense(sparse, grid_size) -> np.ndarray:
   bad = np.any((idx < 0) | (idx >= np.asarray(grid_size)), axis=1)
   if bad.any():
     raise ValueError(f'{bad.sum()} voxel indices outside the grid {tuple(grid_size)}, e.g. {idx[bad][0].tolist()}')
-  bad = (label < 0) | (label >= NUM_CLASSES)
+  bad = (label < 0) | (label >= num_classes)
   if bad.any():
-    raise ValueError(f'{bad.sum()} labels outside 0..16, e.g. {int(label[bad][0])}')
+    raise ValueError(f'{bad.sum()} labels outside 0..{num_classes - 1}, e.g. {int(label[bad][0])}')
   dense = np.zeros(grid_size, np.uint8)
-  dense[idx[:, 0], idx[:, 1], idx[:, 2]] = np.where(label == 0, IGNORE, label).astype(np.uint8)
+  dense[idx[:, 0], idx[:, 1], idx[:, 2]] = np.where(label == 0, ignore, label).astype(np.uint8)
   return dense
 
 
-def dense_to_sparse(dense) -> np.ndarray:
-  """uint8 [X,Y,Z] -> int64 [N,4] rows in C order of (x, y, z); 255 -> label 0 (noise)."""
+def dense_to_sparse(dense, ignore: int) -> np.ndarray:
+  """uint8 [X,Y,Z] -> int64 [N,4] rows in C order of (x, y, z); `ignore` -> label 0 (noise)."""
   idx = np.argwhere(dense > 0)
   label = dense[tuple(idx.T)].astype(np.int64)
-  return np.concatenate([idx, np.where(label == IGNORE, 0, label)[:, None]], axis=1).astype(np.int64)
+  return np.concatenate([idx, np.where(label == ignore, 0, label)[:, None]], axis=1).astype(np.int64)
 
 
 def lidar2cam_current(cam) -> np.ndarray:
@@ -162,15 +160,16 @@ class SurroundOccSource:
     info_path: the info .pkl.
     image_size: (H, W) model input size.
     grid_size: (X, Y, Z) of the GT; an .npy index outside it is an error.
+    label_space: the labels (`config.LabelSpaceConfig`): a label outside it is an error, noise becomes its ignore.
     num_frames: T; frame t > 0 is the t-th previous keyframe (`prev` token), the first of a scene repeats itself.
     with_labels: read the occupancy GT.
     occ_root: if set, GT = occ_root/<basename of lidar_path>.npy instead of the info's occ_path.
     skip_bad: log, count and return None for a bad sample instead of raising.
   """
 
-  def __init__(self, root, info_path, image_size, grid_size, *, num_frames=1, with_labels=True, occ_root=None,
-               skip_bad=False):
-    self.root, self.info_path = root, info_path
+  def __init__(self, root, info_path, image_size, grid_size, label_space, *, num_frames=1, with_labels=True,
+               occ_root=None, skip_bad=False):
+    self.root, self.info_path, self.label_space = root, info_path, label_space
     self.image_size, self.grid_size = tuple(image_size), tuple(grid_size)
     self.num_frames, self.with_labels, self.occ_root, self.skip_bad = num_frames, with_labels, occ_root, skip_bad
     self.infos = load_infos(info_path)
@@ -254,6 +253,6 @@ class SurroundOccSource:
     except (ValueError, OSError, EOFError) as e:
       fail(path, f'cannot read .npy: {e}')
     try:
-      return sparse_to_dense(sparse, self.grid_size)
+      return sparse_to_dense(sparse, self.grid_size, self.label_space.num_classes, self.label_space.ignore)
     except ValueError as e:
       fail(path, str(e))

@@ -59,7 +59,7 @@ def restore_ema(cfg, step: str = 'best', run=None):
   return graphdef, states, int(chosen), run
 
 
-def write_visualizations(graphdef, states, loader, num: int, out_dir: str, *, put_batch=None,
+def write_visualizations(graphdef, states, loader, num: int, out_dir: str, label_space, *, put_batch=None,
                          split: str = 'val') -> list[str]:
   """PNG per sample for the first `num` samples of `loader` (viz.report layout); returns the paths."""
   predict = eval_lib.make_predict_fn(graphdef, return_gates=True)
@@ -68,13 +68,13 @@ def write_visualizations(graphdef, states, loader, num: int, out_dir: str, *, pu
   for batch in loader:
     n = int(batch['occ'].shape[0])
     pad_to = pad_to or n  # one compiled shape, divisible over the mesh like the first batch
-    padded = eval_lib.pad_batch({k: batch[k] for k in (*eval_lib.MODEL_KEYS, 'occ')}, pad_to)
+    padded = eval_lib.pad_batch({k: batch[k] for k in (*eval_lib.MODEL_KEYS, 'occ')}, pad_to, label_space.ignore)
     out = jax.device_get(predict(states, eval_lib.model_inputs(put(padded))))
     for b in range(min(n, num - len(paths))):
       index = int(batch['index'][b]) if 'index' in batch else len(paths)
       img = report.sample_report(
           np.asarray(batch['images'][b]), [p[b] for p in out['pred']], np.asarray(batch['occ'][b]),
-          [g[b] for g in out.get('gates', [])], title=f'{split} sample {index}')
+          [g[b] for g in out.get('gates', [])], label_space, title=f'{split} sample {index}')
       path = os.path.join(out_dir, f'sample_{index:05d}.png')
       report.write_png(path, img)
       paths.append(path)
@@ -90,13 +90,13 @@ def run_eval(cfg, *, split: str = 'val', step: str = 'best', visualize: int = 0,
   put = lambda b: mesh_lib.shard_batch(b, run.batch_sharding)
   loader = lambda: pipeline.make_loader(cfg.data, split, seed=0, shuffle=False, num_epochs=1)
   T = cfg.data.num_frames
-  metrics = eval_lib.evaluate((graphdef, states), loader(), num_batches=num_batches, put_batch=put,
-                              progress=progress, desc=f'eval[{split}, T={T}]')
+  metrics = eval_lib.evaluate((graphdef, states), loader(), cfg.data.label_space, num_batches=num_batches,
+                              put_batch=put, progress=progress, desc=f'eval[{split}, T={T}]')
   name = f'{split}_T{T}_step{chosen}'
   out = out or os.path.join(cfg.workdir, 'eval')
   os.makedirs(out, exist_ok=True)
   label = f'VGGT-Occ (T={T}, EMA, step {chosen})'
-  table = eval_lib.results_table({label: metrics})
+  table = eval_lib.results_table({label: metrics}, cfg.data.label_space)
   metrics.update(split=split, step=chosen, workdir=os.path.abspath(cfg.workdir))
   with open(os.path.join(out, name + '.json'), 'w', encoding='utf-8') as f:
     json.dump(metrics, f, indent=2)
@@ -106,5 +106,5 @@ def run_eval(cfg, *, split: str = 'val', step: str = 'best', visualize: int = 0,
   metrics['files'] = [os.path.join(out, name + ext) for ext in ('.json', '.md')]
   if visualize > 0:
     metrics['files'] += write_visualizations(graphdef, states, loader(), visualize, os.path.join(out, name),
-                                             put_batch=put, split=split)
+                                             cfg.data.label_space, put_batch=put, split=split)
   return metrics

@@ -1,8 +1,9 @@
 """Evaluation over a split: a jitted step (argmax of the finest logits -> confusion counts), summed on device.
 
-`evaluate(model_or_state, loader)` streams a loader (T = 1 or 2 cameras sets per sample, whatever the loader
-yields), accumulates `metrics.confusion_counts` on device, and returns the SurroundOcc metrics dict.
-`make_predict_fn` is the same forward pass returning the predictions (and the fusion gates) for pictures.
+`evaluate(model_or_state, loader, label_space)` streams a loader (T = 1 or 2 cameras sets per sample, whatever
+the loader yields), accumulates the benchmark's counts on device (SurroundOcc: `metrics.confusion_counts`;
+Occ3D: `metrics.occ3d_confusion`, the camera-mask, LiDAR-mask and unmasked confusion matrices) and returns its
+metrics dict. `make_predict_fn` is the same forward pass returning the predictions (and the fusion gates).
 """
 
 from collections.abc import Callable, Iterable
@@ -15,12 +16,50 @@ import tqdm
 from flax import nnx
 
 from vggt_occ_jax import metrics as metrics_lib
+from vggt_occ_jax.config import LabelSpaceConfig
 
 NUM_CAMERAS = 6
-NUM_CLASSES = metrics_lib.NUM_CLASSES
-IGNORE = metrics_lib.IGNORE
 INT32_MAX = 2**31 - 1
 MODEL_KEYS = ('images', 'intrinsics', 'lidar2cam')
+MASK_KEYS = ('mask_camera', 'mask_lidar')  # Occ3D's visibility masks [B,X,Y,Z] uint8 0/1
+
+
+def label_keys(label_space: LabelSpaceConfig) -> tuple[str, ...]:
+  """The batch entries the metric of `label_space` reads: occ, and Occ3D's two masks."""
+  return ('occ', *MASK_KEYS) if label_space.name == 'occ3d' else ('occ',)
+
+
+def count_shape(label_space: LabelSpaceConfig) -> tuple[int, ...]:
+  """Shape of the running counts: SurroundOcc [C,3] triples, Occ3D [3,C,C] confusion matrices."""
+  c = label_space.num_classes
+  return (len(metrics_lib.OCC3D_MASKS), c, c) if label_space.name == 'occ3d' else (c, 3)
+
+
+def batch_counts(pred, labels: dict, label_space: LabelSpaceConfig):
+  """Jittable counts of one batch: pred [B,X,Y,Z] int, labels = the `label_keys` entries."""
+  c = label_space.num_classes
+  if label_space.name == 'occ3d':
+    return metrics_lib.occ3d_confusion(pred, labels['occ'], labels['mask_camera'], labels['mask_lidar'], c)
+  return metrics_lib.confusion_counts(pred, labels['occ'], c, label_space.ignore)
+
+
+def metrics_from_counts(counts, label_space: LabelSpaceConfig) -> dict:
+  """Summed counts -> dict(iou, miou, per_class [the classes but free], ...) as fractions.
+
+  Occ3D: iou / miou / per_class on the camera mask (the official metric), plus miou_lidar and miou_no_mask.
+  """
+  if label_space.name == 'occ3d':
+    out = {}
+    for i, mask in enumerate(metrics_lib.OCC3D_MASKS):
+      r = metrics_lib.iou_from_confusion(counts[i], label_space.free)
+      per_class = [float(r['per_class'][k]) for k in label_space.occupied]
+      if mask == 'camera':
+        out.update(iou=r['iou'], miou=r['miou'], per_class=per_class)
+      else:
+        out.update({f'miou_{mask}': r['miou'], f'per_class_{mask}': per_class})
+    return out
+  r = metrics_lib.iou_from_counts(counts)
+  return dict(iou=r['iou'], miou=r['miou'], per_class=[float(v) for v in r['per_class']])
 
 
 def eval_graph_and_state(model_or_state) -> tuple[nnx.GraphDef, tuple]:
@@ -68,54 +107,62 @@ def make_predict_fn(graphdef: nnx.GraphDef, *, return_gates: bool = True) -> Cal
   return predict
 
 
-def make_eval_step(graphdef: nnx.GraphDef) -> Callable:
-  """jitted (states, counts [17,3] int, inputs, occ [B,X,Y,Z] uint8) -> counts + this batch's counts.
+def make_eval_step(graphdef: nnx.GraphDef, label_space: LabelSpaceConfig) -> Callable:
+  """jitted (states, counts (`count_shape`) int, inputs, labels) -> counts + this batch's counts.
 
-  `counts` is donated, so the running sum stays on device without copies.
+  labels: the `label_keys` entries of the batch (occ [B,X,Y,Z] uint8, Occ3D's masks). `counts` is donated, so
+  the running sum stays on device without copies.
   """
 
-  def step(states, counts, inputs, occ):
+  def step(states, counts, inputs, labels):
     logits = _forward(graphdef, states, inputs, False)['logits'][-1]
     pred = jnp.argmax(logits, axis=-1).astype(jnp.int32)
-    return counts + metrics_lib.confusion_counts(pred, occ).astype(counts.dtype)
+    return counts + batch_counts(pred, labels, label_space).astype(counts.dtype)
 
   return jax.jit(step, donate_argnums=1)
 
 
-def pad_batch(batch: dict, size: int) -> dict:
-  """Pads a short (last) batch to `size` samples by repeating its last one with labels 255 (ignored, so the
-  counts are unchanged); keeps one compiled shape and a batch divisible over the mesh."""
+def pad_batch(batch: dict, size: int, ignore: int) -> dict:
+  """Pads a short (last) batch to `size` samples by repeating its last one with labels `ignore` and masks 0
+  (not counted, so the counts are unchanged); keeps one compiled shape and a batch divisible over the mesh."""
   n = int(batch['occ'].shape[0])
   if n >= size:
     return batch
   out = {k: np.concatenate([v, np.repeat(v[-1:], size - n, 0)]) for k, v in batch.items()}
-  out['occ'][n:] = IGNORE
+  out['occ'][n:] = ignore
+  for k in MASK_KEYS:
+    if k in out:
+      out[k][n:] = 0
   return out
 
 
-def _to_host(counts) -> np.ndarray:
-  return np.zeros((NUM_CLASSES, 3), np.int64) if counts is None else np.asarray(jax.device_get(counts), np.int64)
+def _to_host(counts, shape) -> np.ndarray:
+  return np.zeros(shape, np.int64) if counts is None else np.asarray(jax.device_get(counts), np.int64)
 
 
-def evaluate(model_or_state, loader: Iterable[dict], *, num_batches: int | None = None,
+def evaluate(model_or_state, loader: Iterable[dict], label_space: LabelSpaceConfig, *,
+             num_batches: int | None = None,
              eval_step: Callable | None = None, put_batch: Callable[[dict], Any] | None = None,
              pad_to: int | None = None, progress: bool = True, desc: str = 'eval') -> dict:
   """Metrics of the (EMA) model over one pass of `loader`.
 
   Args:
     model_or_state: see `eval_graph_and_state`.
-    loader: iterable of batches with images, intrinsics, lidar2cam, occ (one epoch, or cut by num_batches).
+    loader: iterable of batches with images, intrinsics, lidar2cam, occ (Occ3D: and its masks), one epoch or
+      cut by num_batches.
+    label_space: the benchmark (metric, classes, ignore label).
     num_batches: stop after this many batches (None: the whole loader).
-    eval_step: a `make_eval_step(graphdef)` to reuse across calls (periodic validation compiles once).
+    eval_step: a `make_eval_step(graphdef, label_space)` to reuse across calls (periodic validation compiles once).
     put_batch: places a batch dict on devices (e.g. sharded over the mesh); default jnp.asarray.
     pad_to: pad short batches to this many samples (default: the first batch's size), see `pad_batch`.
   Returns:
-    dict(iou, miou, per_class (16), counts [17,3] list, num_samples, num_frames); fractions in [0,1].
+    `metrics_from_counts` + dict(counts (list), num_samples, num_frames); fractions in [0,1].
   """
   graphdef, states = eval_graph_and_state(model_or_state)
-  step = eval_step or make_eval_step(graphdef)
+  step = eval_step or make_eval_step(graphdef, label_space)
   put = put_batch or (lambda b: jax.tree.map(jnp.asarray, b))
-  total = np.zeros((NUM_CLASSES, 3), np.int64)
+  shape, keys = count_shape(label_space), label_keys(label_space)
+  total = np.zeros(shape, np.int64)
   counts, voxels = None, 0  # the device-side int32 running sum and the voxels it holds
   num_samples, num_frames = 0, None
   bar = tqdm.tqdm(loader, desc=desc, total=num_batches, disable=not progress, leave=False)
@@ -125,26 +172,31 @@ def evaluate(model_or_state, loader: Iterable[dict], *, num_batches: int | None 
     num_samples += int(batch['occ'].shape[0])
     num_frames = int(batch['images'].shape[1]) // NUM_CAMERAS
     pad_to = pad_to or int(batch['occ'].shape[0])
-    batch = pad_batch({k: batch[k] for k in (*MODEL_KEYS, 'occ')}, pad_to)
+    batch = pad_batch({k: batch[k] for k in (*MODEL_KEYS, *keys)}, pad_to, label_space.ignore)
     batch_voxels = int(np.prod(batch['occ'].shape))
     if counts is None or voxels + batch_voxels > INT32_MAX:  # flush before an int32 count could overflow
-      total += _to_host(counts)
-      counts, voxels = jnp.zeros((NUM_CLASSES, 3), jnp.int32), 0
+      total += _to_host(counts, shape)
+      counts, voxels = jnp.zeros(shape, jnp.int32), 0
     dev = put(batch)
-    counts = step(states, counts, model_inputs(dev), dev['occ'])
+    counts = step(states, counts, model_inputs(dev), {k: dev[k] for k in keys})
     voxels += batch_voxels
   bar.close()
-  counts = total + _to_host(counts)
-  result = metrics_lib.iou_from_counts(counts)
-  return dict(iou=result['iou'], miou=result['miou'], per_class=[float(v) for v in result['per_class']],
-              counts=counts.tolist(), num_samples=num_samples, num_frames=num_frames)
+  counts = total + _to_host(counts, shape)
+  return dict(metrics_from_counts(counts, label_space), counts=counts.tolist(), num_samples=num_samples,
+              num_frames=num_frames)
 
 
-def results_table(rows: dict[str, dict]) -> str:
-  """Markdown table in the paper's Table 1 layout (percent): name -> dict(iou, miou, per_class [16])."""
-  head = ['Method', 'IoU', 'mIoU', *metrics_lib.TABLE_HEADERS]
+def results_table(rows: dict[str, dict], label_space: LabelSpaceConfig) -> str:
+  """Markdown table (percent) of rows name -> metrics dict (`metrics_from_counts`).
+
+  SurroundOcc: the paper's Table 1 layout (IoU, mIoU, the 16 classes). Occ3D: the challenge's (mIoU on the
+  camera mask, then the 17 classes but free, `others` first).
+  """
+  names = [metrics_lib.header(label_space.class_names[k]) for k in label_space.occupied]
+  occ3d = label_space.name == 'occ3d'
+  head = ['Method', *(('mIoU',) if occ3d else ('IoU', 'mIoU')), *names]
   lines = ['| ' + ' | '.join(head) + ' |', '|' + '---|' * len(head)]
   for name, r in rows.items():
-    vals = [f'{100 * float(v):.2f}' for v in (r['iou'], r['miou'], *r['per_class'])]
+    vals = [f'{100 * float(v):.2f}' for v in ((r['miou'],) if occ3d else (r['iou'], r['miou'])) + tuple(r['per_class'])]
     lines.append('| ' + ' | '.join([name, *vals]) + ' |')
   return '\n'.join(lines)

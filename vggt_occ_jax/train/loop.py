@@ -74,8 +74,8 @@ def occupancy_task() -> Task:
     return pipeline.make_loader(micro_batch_data(cfg), 'val', seed=0, shuffle=False, num_epochs=1)
 
   return Task(make_model=build_model, trainable=lambda cfg: model_lib.trainable_filter(cfg.model),
-              objective=lambda cfg: step_lib.occupancy_objective(cfg.train), train_data=train_data,
-              val_data=val_data)
+              objective=lambda cfg: step_lib.occupancy_objective(cfg.train, cfg.data.label_space),
+              train_data=train_data, val_data=val_data)
 
 
 @dataclasses.dataclass
@@ -147,7 +147,8 @@ def validate(run: Run, task: Task, *, eval_step=None, progress: bool = True) -> 
   num_batches = None if cfg.train.eval_batches < 0 else int(cfg.train.eval_batches)
   put = lambda b: mesh_lib.shard_batch(b, run.batch_sharding)
   return eval_lib.evaluate(eval_lib.ema_model_state(run.graphdef, run.state, run.frozen), task.val_data(cfg),
-                           num_batches=num_batches, eval_step=eval_step, put_batch=put, progress=progress)
+                           cfg.data.label_space, num_batches=num_batches, eval_step=eval_step, put_batch=put,
+                           progress=progress)
 
 
 def train(cfg: Config, task: Task, *, resume: bool = False, progress: bool = True,
@@ -173,7 +174,7 @@ def train(cfg: Config, task: Task, *, resume: bool = False, progress: bool = Tru
   eval_step, val = None, None
   if task.val_data is not None:
     from vggt_occ_jax.train import evaluate as eval_lib
-    eval_step = eval_lib.make_eval_step(run.graphdef)
+    eval_step = eval_lib.make_eval_step(run.graphdef, cfg.data.label_space)
   bar = tqdm.tqdm(total=tcfg.steps, initial=start, desc='train', dynamic_ncols=True,
                   disable=not progress or jax.process_index() != 0)
   timer = dict(t=time.perf_counter(), step=start, sps=float('nan'))

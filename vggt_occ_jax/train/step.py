@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
-from vggt_occ_jax.config import TrainConfig
+from vggt_occ_jax.config import LabelSpaceConfig, TrainConfig
 from vggt_occ_jax.train import state as state_lib
 from vggt_occ_jax.train.optimizer import global_norm, lr_schedule
 
@@ -22,8 +22,9 @@ from vggt_occ_jax.train.optimizer import global_norm, lr_schedule
 Objective = Callable[[nnx.Module, dict[str, jax.Array], jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
 
 
-def occupancy_objective(train_cfg: TrainConfig) -> Objective:
-  """VGGTOcc forward on uint8 images [B,S,H,W,3] (/255 here) + the multi-scale occupancy loss.
+def occupancy_objective(train_cfg: TrainConfig, label_space: LabelSpaceConfig) -> Objective:
+  """VGGTOcc forward on uint8 images [B,S,H,W,3] (/255 here) + the multi-scale occupancy loss in `label_space`
+  (its free and ignore labels).
 
   ``train.lovasz_groups`` > 1 averages one Lovasz loss per group of consecutive samples (as DDP's per-GPU loss),
   so on a batch-sharded mesh with one group per data shard the sort stays on its device.
@@ -37,7 +38,7 @@ def occupancy_objective(train_cfg: TrainConfig) -> Objective:
     logits = [x.astype(jnp.float32) for x in out['logits']]
     return losses.occupancy_loss(
         logits, batch['occ'], scale_weights=train_cfg.scale_weights, label_smoothing=train_cfg.label_smoothing,
-        lovasz_groups=train_cfg.lovasz_groups)
+        lovasz_groups=train_cfg.lovasz_groups, free=label_space.free, ignore=label_space.ignore)
 
   return objective
 

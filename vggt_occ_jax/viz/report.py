@@ -1,5 +1,5 @@
 """One PNG per evaluated sample: the six camera images, BEV predictions per scale with the fusion gates
-between them (paper Figure 4), the ground truth, and a class legend in the paper's colours.
+between them (paper Figure 4), the ground truth, and a class legend in the label space's colours.
 
 Layout (RGB, uint8):
   row 1-2  FRONT_LEFT  FRONT  FRONT_RIGHT / BACK_LEFT  BACK  BACK_RIGHT   (the current time's cameras)
@@ -60,18 +60,20 @@ def camera_mosaic(images: np.ndarray, width: int) -> np.ndarray:
   return _stack(rows, axis=0)
 
 
-def bev_tile(labels: np.ndarray, size: int) -> np.ndarray:
-  """Labels [X,Y,Z] -> `size` x `size` RGB BEV in the paper's colours (nearest upsampling)."""
-  return cv2.resize(bev.bev_image(np.asarray(labels)), (size, size), interpolation=cv2.INTER_NEAREST)
+def bev_tile(labels: np.ndarray, size: int, label_space) -> np.ndarray:
+  """Labels [X,Y,Z] -> `size` x `size` RGB BEV in the label space's colours (nearest upsampling)."""
+  return cv2.resize(bev.bev_image(np.asarray(labels), label_space), (size, size), interpolation=cv2.INTER_NEAREST)
 
 
-def legend(width: int) -> np.ndarray:
-  """The 16 class swatches with names, wrapped to `width` px."""
+def legend(width: int, label_space) -> np.ndarray:
+  """The swatches and names of every class but free, wrapped to `width` px."""
   entries = []
-  for k, name in enumerate(colors.CLASS_NAMES, start=1):
+  rgb = colors.class_colors(label_space)
+  for k in label_space.occupied:
+    name = label_space.class_names[k]
     (tw, _), _ = cv2.getTextSize(name, FONT, 0.35, 1)
     cell = np.full((14, 14 + tw + 10, 3), BACKGROUND, np.uint8)
-    cell[2:12, 0:10] = colors.CLASS_COLORS[k]
+    cell[2:12, 0:10] = rgb[k]
     cv2.rectangle(cell, (0, 2), (9, 11), (0, 0, 0), 1)
     cv2.putText(cell, name, (14, 11), FONT, 0.35, (0, 0, 0), 1, cv2.LINE_AA)
     entries.append(cell)
@@ -87,29 +89,31 @@ def legend(width: int) -> np.ndarray:
 
 
 def sample_report(images: np.ndarray, preds: list[np.ndarray], gt: np.ndarray,
-                  gates: list[np.ndarray] | None = None, *, tile: int = 160, title: str = '') -> np.ndarray:
+                  gates: list[np.ndarray] | None, label_space, *, tile: int = 160, title: str = '') -> np.ndarray:
   """The per-sample figure as uint8 RGB [H,W,3].
 
   Args:
     images: uint8 [S,H,W,3], S = T*6, the current six cameras first (only those are drawn).
     preds: predicted labels per scale [X_s,Y_s,Z_s], coarse to fine (the last one is the final prediction).
-    gt: finest ground truth [X,Y,Z] (0 free, 1..16, 255 ignore).
+    gt: finest ground truth [X,Y,Z] in `label_space`.
     gates: per fusion level the gate [X_l,Y_l,Z_l(,C)] in [0,1] (L0 = S0->S1, L1 = S1->S2), or None.
+    label_space: the classes and colours (`config.LabelSpaceConfig`).
     tile: BEV tile size in px.
   """
   gates = list(gates or [])
   bev_row = []
   for s, pred in enumerate(preds):
     name = f'pred S{s} (final)' if s == len(preds) - 1 else f'pred S{s}'
-    bev_row.append(_titled(bev_tile(pred, tile), name))
+    bev_row.append(_titled(bev_tile(pred, tile, label_space), name))
     if s < len(gates):
       heat = gates_viz.gate_heatmap(gates[s], (tile, tile))
       bar = gates_viz.colorbar(tile)
       bev_row.append(_titled(np.concatenate([heat, np.full((tile, 2, 3), BACKGROUND, np.uint8), bar], 1),
                              f'gate L{s} (coarse=1)'))
-  bev_row.append(_titled(bev_tile(gt, tile), 'ground truth'))
+  bev_row.append(_titled(bev_tile(gt, tile, label_space), 'ground truth'))
   bev_strip = _stack(bev_row, axis=1)
-  rows = [camera_mosaic(images[:len(CAMERA_NAMES)], bev_strip.shape[1]), bev_strip, legend(bev_strip.shape[1])]
+  rows = [camera_mosaic(images[:len(CAMERA_NAMES)], bev_strip.shape[1]), bev_strip,
+          legend(bev_strip.shape[1], label_space)]
   if title:
     rows.insert(0, _titled(np.zeros((0, bev_strip.shape[1], 3), np.uint8), title))
   return np.pad(_stack(rows, axis=0), ((PAD, PAD), (PAD, PAD), (0, 0)), constant_values=BACKGROUND)

@@ -19,11 +19,11 @@ from vggt_occ_jax.data import augment, pipeline, surroundocc
 from vggt_occ_jax.viz import report
 
 
-def sample_picture(sample, width=900) -> np.ndarray:
+def sample_picture(sample, label_space, width=900) -> np.ndarray:
   """RGB uint8 picture of a loader sample dict (images [S,H,W,3], optional occ [X,Y,Z]), `width` px wide."""
   rows = [report.camera_mosaic(sample['images'], width)]
   if 'occ' in sample:
-    rows += [report.bev_tile(sample['occ'], min(width // 2, 400)), report.legend(width)]
+    rows += [report.bev_tile(sample['occ'], min(width // 2, 400), label_space), report.legend(width, label_space)]
   gap = np.full((report.PAD, width, 3), report.BACKGROUND, np.uint8)
   out = []
   for r in rows:
@@ -51,7 +51,7 @@ def main(argv=None) -> int:
     sample = source.load(args.index)
     if args.augment:
       sample = augment.random_augment(sample, np.random.default_rng(0), cfg.augment, cfg.pc_range)
-    cv2.imwrite(args.out, cv2.cvtColor(sample_picture(sample), cv2.COLOR_RGB2BGR))
+    cv2.imwrite(args.out, cv2.cvtColor(sample_picture(sample, cfg.label_space), cv2.COLOR_RGB2BGR))
     print(f'{args.out}: sample {args.index} of {source!r}, cameras {list(surroundocc.CAM_NAMES)}')
 
   return cli.run(picture, prog='vggt_occ_jax.viz.sample', verbose=args.verbosity >= 1)

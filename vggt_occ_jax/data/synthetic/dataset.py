@@ -49,7 +49,8 @@ def scene_samples(args):
     name = f'synthetic-{tokens[f]}'
     occ_rel = f'nuscenes_occ/samples/{name}__LIDAR_TOP.pcd.bin.npy'
     labels = voxelize(scene, cfg['grid_size'], cfg['pc_range'], origin)
-    _write(os.path.join(root, occ_rel), lambda p: np.save(p, surroundocc.dense_to_sparse(labels)))
+    # voxelize writes no noise label, so the ignore value never occurs
+    _write(os.path.join(root, occ_rel), lambda p: np.save(p, surroundocc.dense_to_sparse(labels, ignore=255)))
     cams = {}
     for c, cam in enumerate(rig.CAM_NAMES):
       img, _, _ = render(scene, k[c], lidar2world @ cam2lidar[c], hw, rng)
