@@ -8,6 +8,14 @@ in JAX (`layers.Block`) and in torch (equivalent nn modules + SDPA). Timings: mi
 Estimated encoder time = 12 DINO + 8 frame + 8 global blocks. Prints one JSON object.
 
   python bench/attention.py [--runs 5] [--dtypes float32,bfloat16] [--no-torch] [--no-blocks]
+
+--tpu-memory TOPOLOGY (e.g. v5e:2x2) instead compiles, deviceless, for one chip of that TPU topology (libtpu;
+run with ALLOW_MULTIPLE_LIBTPU_LOAD=1 JAX_PLATFORMS=cpu) VGGT-1B's global attention (bf16, 16 heads, hd 64,
+6 x 1301 and 12 x 1301 tokens) forward and forward+backward with XLA's dot_product_attention, the Pallas TPU
+flash_attention kernel (padded to 128s, padding masked by segment ids), splash ('splash'), 'chunked' and
+'auto' (what attention.attention picks when lowered for a TPU), and prints the compiler's memory analysis (MiB):
+
+  ALLOW_MULTIPLE_LIBTPU_LOAD=1 JAX_PLATFORMS=cpu python bench/attention.py --tpu-memory v5e:2x2
 """
 
 from __future__ import annotations
@@ -55,6 +63,51 @@ def jax_attention(dtype_name, runs):
       fj = jax.jit(f)
       out[f'{kind}/{name}'] = timeit(lambda: jax.block_until_ready(fj(q, k, v)), runs)
   return out
+
+
+TPU_SIZES = {'T1': 6 * 1301, 'T2': 12 * 1301}  # VGGT-1B global attention at 378x672, T = 1 and 2
+TPU_HEADS = 16
+
+
+def pallas_flash(q, k, v):
+  """jax.experimental.pallas.ops.tpu.flash_attention on [B, N, heads, hd], N padded to 128s and masked."""
+  import jax.numpy as jnp
+  from jax.experimental.pallas.ops.tpu import flash_attention as fa
+
+  b, n, _, d = q.shape
+  length = -(-n // 128) * 128
+  pad = lambda x: jnp.pad(x, ((0, 0), (0, length - n), (0, 0), (0, 0))).transpose(0, 2, 1, 3)
+  seg = jnp.broadcast_to((jnp.arange(length) >= n).astype(jnp.int32), (b, length))
+  out = fa.flash_attention(pad(q), pad(k), pad(v), segment_ids=fa.SegmentIds(seg, seg), sm_scale=d**-0.5)
+  return out.transpose(0, 2, 1, 3)[:, :n]
+
+
+def tpu_memory(topology: str) -> dict:
+  import jax
+  import jax.numpy as jnp
+  from jax.experimental import topologies
+
+  from vggt_occ_jax.models.vggt import attention as attn
+
+  device = topologies.get_topology_desc(topology, 'tpu').devices[0]
+  impls = {'xla_dpa': lambda q, k, v: jax.nn.dot_product_attention(q, k, v), 'pallas_flash': pallas_flash,
+           'splash': attn.attention_splash, 'chunked': attn.attention_chunked, 'auto': attn.attention}
+  grads = lambda f: jax.grad(lambda q, k, v: jnp.sum(f(q, k, v).astype(jnp.float32)), (0, 1, 2))
+  out = {}
+  for size, n in TPU_SIZES.items():
+    spec = jax.ShapeDtypeStruct((1, n, TPU_HEADS, HD), jnp.bfloat16,
+                                sharding=jax.sharding.SingleDeviceSharding(device))
+    for name, f in impls.items():
+      for mode, g in (('fwd', f), ('fwd_bwd', grads(f))):
+        key = f'{size}/{name}/{mode}'
+        try:
+          mem = jax.jit(g).lower(spec, spec, spec).compile().memory_analysis()
+        except Exception as e:  # XLA's attention backward at T=2 does not fit one chip
+          out[key] = {'error': str(e).splitlines()[0][:200]}
+          continue
+        out[key] = {f: round(getattr(mem, f'{f}_size_in_bytes') / 2**20, 1) for f in ('argument', 'output', 'temp')}
+  return {'bench': 'attention_tpu_memory', 'topology': topology, 'device': device.device_kind, 'unit': 'MiB',
+          'tokens': TPU_SIZES, 'heads': TPU_HEADS, 'head_dim': HD, 'dtype': 'bfloat16', 'results': out}
 
 
 def torch_attention(dtype_name, runs):
@@ -154,7 +207,11 @@ def main():
   ap.add_argument('--dtypes', default='float32,bfloat16')
   ap.add_argument('--no-torch', action='store_true')
   ap.add_argument('--no-blocks', action='store_true')
+  ap.add_argument('--tpu-memory', metavar='TOPOLOGY', help='TPU compiler memory at VGGT-1B sizes instead')
   args = ap.parse_args()
+  if args.tpu_memory:
+    print(json.dumps(tpu_memory(args.tpu_memory), indent=1))
+    return
   load_before = os.getloadavg()
   results = {}
   for dt in args.dtypes.split(','):

@@ -13,6 +13,7 @@ import pathlib
 import pytest
 
 os.environ.setdefault('JAX_PLATFORMS', 'cpu')
+os.environ.setdefault('ALLOW_MULTIPLE_LIBTPU_LOAD', '1')  # deviceless TPU compiles in several workers at once
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 

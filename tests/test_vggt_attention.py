@@ -96,3 +96,25 @@ def test_chunked_check_grads_float64():
     assert f(q, k, v).dtype == jnp.float64
     # float64 end to end (the VJP's probabilities too): finite differences agree to ~1e-7.
     check_grads(f, (q, k, v), order=1, modes=('rev',), atol=1e-6, rtol=1e-6)
+
+
+# Splash (Pallas TPU) in the Pallas interpreter: 200 tokens are padded to 256 (two blocks, the padding masked as
+# its own segment), 128 is not padded.
+@pytest.mark.parametrize('shape', [(2, 200, 1, 64), (1, 128, 1, 128)], ids=str)
+def test_splash_interpret_matches_reference(shape):
+  q, k, v = _qkv(shape, seed=5)
+  w = jax.random.normal(jax.random.key(6), shape)
+  splash = lambda a, b, c: attn.attention_splash(a, b, c, interpret=True)
+  out, vjp = jax.vjp(splash, q, k, v)
+  ref, ref_vjp = jax.vjp(attn.attention_reference, q, k, v)
+  assert out.shape == q.shape and out.dtype == q.dtype
+  # fp32 online softmax against the one-pass reference: rounding as for the chunked loop (see above).
+  np.testing.assert_allclose(out, ref, atol=3e-5)
+  for g, r in zip(vjp(w), ref_vjp(w)):
+    np.testing.assert_allclose(g, r, atol=2e-4 * float(jnp.abs(r).max()))
+
+
+def test_auto_on_cpu_is_chunked():
+  q, k, v = _qkv((1, 24, 2, 8))  # a shape of its own: jit's trace cache ignores the implementation() context
+  hlo = jax.jit(attn.attention).lower(q, k, v).as_text()
+  assert 'while' in hlo and 'tpu_custom_call' not in hlo  # the CPU branch only: the chunked loop

@@ -13,8 +13,16 @@ Implementations (``impl``):
   (bench/attention.py); exact up to rounding.
   Its VJP is hand-written (flash-attention style): only q, k, v, the output and the per-query logsumexp
   are kept, and the backward recomputes each block's probabilities (float64 inputs compute in float64).
+- ``"splash"``: the Pallas TPU splash-attention kernel (``jax.experimental.pallas.ops.tpu.splash_attention``),
+  fused forward and backward. Its blocks are 128 tokens: the sequence is zero-padded to a multiple of 128 and
+  the padding is a second segment (``segment_ids``), so real queries never attend to it and padded queries
+  (dropped) attend only to padding (no empty softmax row). Under a mesh (the aval's, or a context mesh) the
+  kernel runs in a ``shard_map`` (Mosaic kernels are not partitioned automatically): the batch dim over every
+  mesh axis when it divides, else the heads, else replicated. TPU only (``interpret=True`` runs the kernel in
+  the Pallas interpreter, e.g. on CPU, for tests).
 - ``"cudnn"``: ``jax.nn.dot_product_attention(implementation="cudnn")`` (GPU, fp16/bf16).
-- ``"auto"`` (default): cudnn on GPU for half-precision inputs, otherwise chunked.
+- ``"auto"`` (default): per the platform the call is lowered for (``vggt_occ_jax/ops/backend.py``, where each
+  choice is explained): splash on TPU, cudnn on GPU for half-precision inputs, otherwise chunked.
 
 ``with implementation("reference"): ...`` changes the default ``impl`` for calls traced inside it (used by
 benchmarks and tests to compare implementations inside whole models).
@@ -27,6 +35,12 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_kernel as splash_kernel
+from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_mask as splash_mask
+from jax.sharding import PartitionSpec as P
+
+from vggt_occ_jax.ops import backend
 
 # Bytes of fp32 logits per step. Forward: one head per step, ~12 MB (bf16 global attention at 3486 tokens: 72 ms
 # against 128 ms for all 6 heads in 8 MB steps; frame attention alike). Backward: all heads, 8 MB.
@@ -175,16 +189,66 @@ def attention_chunked(q: jax.Array, k: jax.Array, v: jax.Array, *, block: int | 
   return _blocked(qt, kt, vt, fwd, bwd).transpose(1, 2, 0, 3)
 
 
+SPLASH_BLOCK = 128  # splash_attention's default block sizes (query and key, forward and backward)
+
+
+def _splash(heads: int, length: int, interpret: bool):
+  """Splash kernel for [heads, length, hd] (one sample), every query sees every key of its segment.
+
+  Built per call, not cached: the kernel holds its mask tables as arrays, which are tracers when built inside a
+  transformation.
+  """
+  mask = splash_mask.MultiHeadMask([splash_mask.FullMask((length, length)) for _ in range(heads)])
+  return splash_kernel.make_splash_mha_single_device(mask, interpret=interpret)
+
+
+def _shard_spec(mesh, shape: tuple[int, ...]) -> P:
+  """Batch dim of a [B, heads, N, hd] array over every mesh axis if it divides, else the heads, else none."""
+  axes = tuple(mesh.axis_names)
+  if shape[0] % mesh.size == 0:
+    return P(axes)
+  if shape[1] % mesh.size == 0:
+    return P(None, axes)
+  return P()
+
+
+def attention_splash(q: jax.Array, k: jax.Array, v: jax.Array, *, interpret: bool = False) -> jax.Array:
+  """Pallas splash attention on [B, N, heads, hd] (see the module docstring: padding, segments, sharding)."""
+  b, n, h, d = q.shape
+  length = -(-n // SPLASH_BLOCK) * SPLASH_BLOCK
+  kernel = _splash(h, length, interpret)
+  segments = jnp.asarray(np.arange(length) >= n, jnp.int32)  # 0 real tokens, 1 padding
+  q = (q.astype(jnp.float32) * (1.0 / math.sqrt(d))).astype(q.dtype)  # the kernel applies no scale
+  qt, kt, vt = (jnp.pad(x, ((0, 0), (0, length - n), (0, 0), (0, 0))).transpose(0, 2, 1, 3) for x in (q, k, v))
+
+  def per_sample(qi, ki, vi):
+    ids = splash_kernel.SegmentIds(segments, segments)
+    return jax.vmap(lambda a, bb, c: kernel(a, bb, c, segment_ids=ids))(qi, ki, vi)
+
+  mesh = jax.typeof(q).sharding.mesh
+  if mesh.empty:
+    mesh = jax.sharding.get_abstract_mesh()
+  if mesh.empty or mesh.size == 1:
+    out = per_sample(qt, kt, vt)
+  else:
+    spec = _shard_spec(mesh, qt.shape)
+    out = jax.shard_map(per_sample, mesh=mesh, in_specs=(spec,) * 3, out_specs=spec, check_vma=False)(qt, kt, vt)
+  return out.transpose(0, 2, 1, 3)[:, :n]
+
+
+def _cudnn(q, k, v):
+  return jax.nn.dot_product_attention(q, k, v, implementation='cudnn')
+
+
+_IMPLS = {'reference': attention_reference, 'chunked': attention_chunked, 'splash': attention_splash,
+          'cudnn': _cudnn}
+
+
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, impl: str | None = None) -> jax.Array:
   """Attention on [B, N, heads, hd] inputs (fp32 or bf16); returns [B, N, heads, hd] in q.dtype."""
   impl = impl or _DEFAULT_IMPL.get()
   if impl == 'auto':
-    half = q.dtype in (jnp.bfloat16, jnp.float16)
-    impl = 'cudnn' if jax.default_backend() == 'gpu' and half else 'chunked'
-  if impl == 'reference':
-    return attention_reference(q, k, v)
-  if impl == 'chunked':
-    return attention_chunked(q, k, v)
-  if impl == 'cudnn':
-    return jax.nn.dot_product_attention(q, k, v, implementation='cudnn')
-  raise ValueError(f'unknown attention impl {impl!r}')
+    return backend.dispatch(lambda platform: backend.attention_impl(platform, q.dtype), _IMPLS, q, k, v)
+  if impl not in _IMPLS:
+    raise ValueError(f'unknown attention impl {impl!r}')
+  return _IMPLS[impl](q, k, v)

@@ -1,0 +1,65 @@
+"""Kernel choice per backend, all in one place.
+
+The backend is the platform a function is lowered for, which is not ``jax.default_backend()``: a TPU program
+compiled deviceless (libtpu topology devices, ``JAX_PLATFORMS=cpu``) is traced with the CPU as the default
+backend. ``dispatch`` stages one alternative per platform with ``lax.platform_dependent``; lowering keeps only
+the target platform's branch, so the compiler never sees the others (their memory included). Outside ``jit``
+the default backend's branch runs.
+
+Memory figures are the TPU compiler's buffer assignment (v5e, deviceless, one chip) from the benchmarks named;
+CPU times are the benchmarks' medians on 2 cores.
+
+- attention (models/vggt/attention.py), bench/attention.py --tpu-memory, VGGT-1B global attention, bf16,
+  16 heads, hd 64, temp MiB forward / forward+backward:
+
+    | tokens | XLA dot_product_attention | Pallas flash_attention | Pallas splash_attention | chunked |
+    |---|---|---|---|---|
+    | 6 x 1301 (T=1) | 7442 / 7442 | 30.6 / 274.7 | 30.7 / 153.1 | 20.2 / 192.7 |
+    | 12 x 1301 (T=2) | 14884 / out of HBM | 183.1 / 671.2 | 183.2 / 367.1 | 122.9 / 457.5 |
+
+  TPU: splash. XLA's fused attention materialises the [heads, N, N] logits (7.3 GiB at T=1). Splash ties
+  flash in the forward and needs 44-45 % less in the backward. The chunked loop's forward is 10-60 MiB smaller
+  (it keeps no padded copies) but it is a sequential ``lax.map`` of (head, query block) steps, not a fused
+  kernel. float64 (tests only; TPUs have none) takes the chunked loop.
+  GPU: cuDNN's fused attention for fp16 / bf16 (what it supports), the chunked loop for fp32.
+  CPU: the chunked loop (bench/attention.py: ~5x the reference's speed at 3486 tokens, bf16).
+"""
+
+import functools
+from collections.abc import Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+
+PLATFORMS = ('cpu', 'tpu', 'gpu')
+
+
+def attention_impl(platform: str, dtype) -> str:
+  """The ``models/vggt/attention.py`` implementation for inputs of ``dtype`` lowered for ``platform``."""
+  half = jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16)
+  if platform == 'tpu':
+    return 'chunked' if jnp.dtype(dtype) == jnp.float64 else 'splash'
+  if platform == 'gpu':
+    return 'cudnn' if half else 'chunked'
+  return 'chunked'
+
+
+@functools.cache
+def _has_gpu() -> bool:
+  """Whether this process has a GPU backend (only then can anything be lowered for CUDA / ROCm)."""
+  try:
+    return bool(jax.devices('gpu'))
+  except RuntimeError:
+    return False
+
+
+def dispatch(choose: Callable[[str], str], impls: Mapping[str, Callable], *args):
+  """``impls[choose(p)](*args)`` for the platform p ('cpu' | 'tpu' | 'gpu') the enclosing function is lowered for.
+
+  Every chosen alternative is traced; the GPU one only where a GPU backend exists (cuDNN calls cannot be
+  traced without one, and nothing can be lowered for a GPU without one).
+  """
+  branches = {'cpu': impls[choose('cpu')], 'tpu': impls[choose('tpu')]}
+  if _has_gpu():
+    branches['cuda'] = branches['rocm'] = impls[choose('gpu')]
+  return jax.lax.platform_dependent(*args, **branches)
