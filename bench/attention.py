@@ -129,9 +129,9 @@ def jax_blocks(dtype_name, runs):
   import numpy as np
   from flax import nnx
 
+  from vggt_occ_jax.models.precision import Policy
   from vggt_occ_jax.models.vggt import layers, rope
 
-  dtype = jnp.dtype(dtype_name)
   tables = rope.rope_tables(rope.token_positions((18, 32), 5), HD, 100.0)
   kinds = {'dino': (False, 1e-6, 'frame', None), 'frame': (True, 1e-5, 'frame', tables),
            'global': (True, 1e-5, 'global', tuple(jnp.tile(t, (6, 1)) for t in tables))}
@@ -140,10 +140,10 @@ def jax_blocks(dtype_name, runs):
   for kind, (qk_norm, eps, size, tab) in kinds.items():
     block = nnx.eval_shape(lambda: layers.Block(
       384, HEADS, mlp_ratio=4.0, qkv_bias=True, proj_bias=True, ffn_bias=True, qk_norm=qk_norm, init_values=0.1,
-      norm_eps=eps, kernel_init=layers.TORCH_LINEAR_INIT, dtype=dtype, rngs=nnx.Rngs(0)))
+      norm_eps=eps, kernel_init=layers.TORCH_LINEAR_INIT, policy=Policy.named(dtype_name), rngs=nnx.Rngs(0)))
     graphdef, state = nnx.split(block)
     state = jax.tree.map(lambda s: jnp.asarray(0.05 * rng.standard_normal(s.shape), jnp.float32), state)
-    x = jnp.asarray(rng.standard_normal((*SIZES[size], 384)), dtype)
+    x = jnp.asarray(rng.standard_normal((*SIZES[size], 384)), jnp.float32)  # the residual stream
     f = jax.jit(lambda st, x, tab=tab: nnx.merge(graphdef, st)(x, tab))
     out[f'block/{kind}'] = timeit(lambda: jax.block_until_ready(f(state, x)), runs)
   return out

@@ -47,15 +47,16 @@ def worker(dtype_name: str, impl: str, runs: int) -> dict:
   import numpy as np
   from flax import nnx
 
+  from vggt_occ_jax.models.precision import Policy
   from vggt_occ_jax.models.vggt import attention
   from vggt_occ_jax.models.vggt.aggregator import Aggregator
   from vggt_occ_jax.models.vggt.config import AggregatorConfig
 
-  dtype = jnp.dtype(dtype_name)
   cfg = AggregatorConfig(embed_dim=384, depth=8, num_heads=6, patch_embed='dinov2_vits14_reg')
   rss_import = _rss_mb()
   # Abstract build + NumPy random params: no init kernels to compile, no init-time temporaries in the RSS.
-  graphdef, abstract = nnx.split(nnx.eval_shape(lambda: Aggregator(cfg, dtype=dtype, rngs=nnx.Rngs(0))))
+  policy = Policy.named(dtype_name)
+  graphdef, abstract = nnx.split(nnx.eval_shape(lambda: Aggregator(cfg, policy=policy, rngs=nnx.Rngs(0))))
   rng = np.random.default_rng(4000)
   state = jax.tree.map(lambda a: jnp.asarray(0.02 * rng.standard_normal(a.shape, np.float32)), abstract)
   images = jax.random.uniform(jax.random.key(4002), (1, 6, 252, 448, 3), jnp.float32)

@@ -17,15 +17,15 @@ import jax.numpy as jnp
 import machine  # bench/machine.py
 from flax import nnx
 
+from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.models.vggt.aggregator import Aggregator, AggregatorConfig
 
 MIB = 2**20
 
 
 def analyse(cfg, *, frames, hw, layers, dtype, param_dtype, remat):
-  model = nnx.eval_shape(lambda: Aggregator(cfg, dtype=dtype, remat=remat, rngs=nnx.Rngs(0)))
-  graphdef, state = nnx.split(model)
-  state = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, param_dtype), state)
+  policy = Policy(dtype, param_dtype)
+  graphdef, state = nnx.split(nnx.eval_shape(lambda: Aggregator(cfg, policy=policy, remat=remat, rngs=nnx.Rngs(0))))
 
   def forward(state, images):
     return nnx.merge(graphdef, state)(images, layers)[0]

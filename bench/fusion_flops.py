@@ -64,7 +64,7 @@ def main():
       sigmoid_at_S1=flops(jax.nn.sigmoid, COARSE[:-1] + (64,)),
       trilinear_up2x_64ch_once=flops(blocks.upsample2x, COARSE[:-1] + (64,)),
       mix_g_coarse_curr_at_S2=flops(lambda g_, c, h: h + g_ * (c - h), FINE, FINE, FINE),
-      dwconv3_64_at_S2=module_flops(lambda r: blocks.dwconv3d(64, dtype=jnp.float32, rngs=r), FINE),
+      dwconv3_64_at_S2=module_flops(lambda r: blocks.dwconv3d(64, rngs=r), FINE),
       layernorm_64_at_S2=module_flops(lambda r: nnx.LayerNorm(64, rngs=r), FINE),
   )
   breakdown = {k: v * g for k, v in breakdown.items()}

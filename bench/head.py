@@ -36,7 +36,8 @@ def child(dtype_name: str, mode: str, runs: int, query_chunk: int | None, mlp_ch
 
   from configs import surroundocc_nuscenes
   from vggt_occ_jax import config
-  from vggt_occ_jax.models.occ.model import DTYPES, build_decoder, build_neck, run_head
+  from vggt_occ_jax.models.occ.model import build_decoder, build_neck, run_head
+  from vggt_occ_jax.models.precision import Policy
 
   full = surroundocc_nuscenes.get_config()
   cfg = full.model
@@ -47,12 +48,13 @@ def child(dtype_name: str, mode: str, runs: int, query_chunk: int | None, mlp_ch
     cfg.head.mlp_chunk = mlp_chunk or None
   cfg.head.remat = cfg.head.remat or remat
   cfg = config.parse(full).model
-  dtype = DTYPES[dtype_name]
+  dtype = jnp.dtype(dtype_name)
   h, w = 14 * PATCH_HW[0], 14 * PATCH_HW[1]
   dim_in = 2 * cfg.encoder.aggregator.embed_dim
 
   def build():
-    return build_neck(cfg, dim_in, dtype=dtype, rngs=nnx.Rngs(0)), build_decoder(cfg, dtype=dtype, rngs=nnx.Rngs(1))
+    policy = Policy.named(dtype_name)
+    return build_neck(cfg, dim_in, policy=policy, rngs=nnx.Rngs(0)), build_decoder(cfg, policy=policy, rngs=nnx.Rngs(1))
 
   graphdef, abstract = nnx.split(nnx.eval_shape(build))
   rng = np.random.default_rng(0)

@@ -14,6 +14,7 @@ from vggt_occ_jax import config
 from vggt_occ_jax.models.occ import blocks
 from vggt_occ_jax.models.occ.decoder import OccDecoder, scale_grids
 from vggt_occ_jax.models.occ.fusion import VARIANTS, Fusion
+from vggt_occ_jax.models.precision import Policy
 
 
 def test_upsample2x_matches_torch_trilinear():
@@ -92,7 +93,7 @@ def test_conv_only_decoder_shapes_grads():
 
 
 def test_bf16_compute_fp32_params():
-  dec = OccDecoder(_conv_only_cfg('unet'), feat_dim=4, num_levels=1, num_classes=17, dtype=jnp.bfloat16,
+  dec = OccDecoder(_conv_only_cfg('unet'), feat_dim=4, num_levels=1, num_classes=17, policy=Policy.named('bfloat16'),
                    rngs=nnx.Rngs(0))
   assert all(p.dtype == jnp.float32 for p in jax.tree.leaves(nnx.state(dec, nnx.Param)))
   out = nnx.jit(lambda m: m([jnp.zeros((1, 6, 2, 3, 4))], None))(dec)

@@ -12,6 +12,7 @@ from jax.test_util import check_grads
 from vggt_occ_jax.geometry.cameras import FisheyeCamera, PinholeCamera
 from vggt_occ_jax.geometry.jacobian import projection_jacobian
 from vggt_occ_jax.models.occ.pada import PADA, SIGMA_EPS
+from vggt_occ_jax.models.precision import Policy
 
 C, HEADS, LEVELS, POINTS = 16, 2, 2, 2
 HW = (48, 64)
@@ -40,7 +41,7 @@ def _rig(dtype=jnp.float32, yaws=YAWS, fisheye=False):
 def _layer(stages, dtype=jnp.float32, seed=0):
   """A layer whose every parameter is perturbed away from its (partly zero) init."""
   layer = PADA(C, num_heads=HEADS, num_levels=LEVELS, num_points=POINTS, stage1=stages[0], stage2=stages[1],
-               stage3=stages[2], query_chunk=None, param_dtype=dtype, dtype=dtype, rngs=nnx.Rngs(seed))
+               stage3=stages[2], query_chunk=None, policy=Policy(dtype, dtype), rngs=nnx.Rngs(seed))
   graphdef, params, rest = nnx.split(layer, nnx.Param, ...)
   rng = np.random.default_rng(seed + 1)
   params = jax.tree.map(lambda p: jnp.asarray(np.asarray(p) + 0.1 * rng.normal(size=p.shape), p.dtype), params)

@@ -9,6 +9,7 @@ import pytest
 from conftest import find, fixture_params, vggt_aggregator_dirs
 from flax import nnx
 
+from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.models.vggt.dinov2 import normalize_images
 from vggt_occ_jax.models.vggt.params import load_aggregator
 
@@ -85,15 +86,17 @@ def test_layer_selection_with_remat(first_case):
     np.testing.assert_allclose(np.asarray(got), want, rtol=0, atol=1e-6)
 
 
-def test_bfloat16_forward_close(first_case):
-  d, _, images, ref, _ = first_case
-  model = load_aggregator(d / 'weights.safetensors', d / 'config.json', dtype=jnp.bfloat16)
+def test_bfloat16_forward_close(case):
+  """Every fixture, also those without an autocast file (test_precision_autocast holds the per-layer bar)."""
+  d, _, images, ref, _ = case
+  model = load_aggregator(d / 'weights.safetensors', d / 'config.json', policy=Policy.named('bfloat16'))
   outs, _ = _forward(model, images, (-1,))
-  assert outs[0].dtype == jnp.bfloat16
+  assert outs[0].dtype == jnp.float32  # the residual stream stays float32, as under torch autocast
   last = sorted(k for k in ref.files if k.startswith('layer_'))[-1]
-  err = np.abs(np.asarray(outs[0], np.float32) - ref[last])
-  # bf16 keeps 8 mantissa bits: per-op relative error ~4e-3 on O(1) LayerNorm-scaled tokens (|max| ~4).
-  assert err.mean() < 0.05 and err.max() < 0.5, (err.mean(), err.max())
+  err = np.abs(np.asarray(outs[0]) - ref[last])
+  # bf16 keeps 8 mantissa bits: matmul results rounded with relative error <= 2^-9 on O(1) LayerNorm-scaled
+  # tokens (|max| ~4); autocast's own max error on the autocast fixture is 0.017.
+  assert err.mean() < 0.005 and err.max() < 0.05, (err.mean(), err.max())
 
 
 def test_remat_gradients_finite_and_truncated(first_case):

@@ -9,6 +9,7 @@ import pytest
 from conftest import Found, fixture_params, vggt_fixture_dirs
 from flax import nnx
 
+from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.models.vggt import dpt
 from vggt_occ_jax.models.vggt.params import load_from_torch
 
@@ -24,10 +25,10 @@ def _dpt_cases() -> Found:
 CASES = _dpt_cases()
 
 
-def _build(d, name, dtype=jnp.float32):
+def _build(d, name, policy=Policy()):
   """The head with the fixture's weights (built abstractly: eager random init would compile ~40 kernels)."""
   kw = dict(json.loads((d / 'config.json').read_text())['heads'][name])
-  head = nnx.eval_shape(lambda: dpt.DPTHead(kw.pop('dim_in'), **kw, dtype=dtype, rngs=nnx.Rngs(0)))
+  head = nnx.eval_shape(lambda: dpt.DPTHead(kw.pop('dim_in'), **kw, policy=policy, rngs=nnx.Rngs(0)))
   return load_from_torch(head, d / 'weights.safetensors', name + '.')
 
 
@@ -101,7 +102,7 @@ def test_bf16_close_to_fp32(case):
   tokens, hw, psi = _inputs(d)
   run = nnx.jit(lambda m, t: m.pyramid(t, hw, psi)[-1])
   a = run(_build(d, name), tokens)
-  b = run(_build(d, name, jnp.bfloat16), tokens)
+  b = run(_build(d, name, Policy.named('bfloat16')), tokens)
   assert b.dtype == jnp.bfloat16
   # bf16 activations through ~12 convs: a few 2^-8 relative steps; compare against the level's scale.
   assert float(jnp.max(jnp.abs(b.astype(jnp.float32) - a))) < 5e-2 * float(jnp.max(jnp.abs(a)))

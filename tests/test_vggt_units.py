@@ -10,6 +10,7 @@ from conftest import Found, find, fixture_params, fixtures_dir, vggt_aggregator_
 from flax import nnx
 from jax.test_util import check_grads
 
+from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.models.vggt import layers, rope
 from vggt_occ_jax.models.vggt.aggregator import Aggregator, AggregatorConfig
 from vggt_occ_jax.models.vggt.pos_embed import interpolate_pos_embed
@@ -96,7 +97,7 @@ def test_layernorm_eps():
 
 
 def test_mlp_gelu_is_exact_erf():
-  mlp = layers.Mlp(4, 4, bias=False, kernel_init=nnx.initializers.zeros, dtype=jnp.float32, rngs=nnx.Rngs(0))
+  mlp = layers.Mlp(4, 4, bias=False, kernel_init=nnx.initializers.zeros, policy=Policy(), rngs=nnx.Rngs(0))
   mlp.fc1.kernel[...] = jnp.eye(4)
   mlp.fc2.kernel[...] = jnp.eye(4)
   x = jnp.linspace(-3, 3, 8).reshape(2, 4)
@@ -133,9 +134,9 @@ def test_block_gradients_float64():
   with jax.enable_x64(True):
     block = layers.Block(16, 2, mlp_ratio=2.0, qkv_bias=True, proj_bias=True, ffn_bias=True, qk_norm=True,
                          init_values=0.5, norm_eps=1e-5, kernel_init=layers.TORCH_LINEAR_INIT,
-                         dtype=jnp.float64, rngs=nnx.Rngs(0))
+                         policy=Policy.named('float64'), rngs=nnx.Rngs(0))
     graphdef, params = nnx.split(block)
-    params = jax.tree.map(lambda a: a.astype(jnp.float64), params)
+    assert all(a.dtype == jnp.float64 for a in jax.tree.leaves(params))
     tables = rope.rope_tables(rope.token_positions((2, 3), 1), 8, 100.0)
     tables = tuple(t.astype(jnp.float64) for t in tables)
     x = jax.random.normal(jax.random.key(1), (1, 7, 16), jnp.float64)
@@ -144,14 +145,14 @@ def test_block_gradients_float64():
     def f(params, x):
       return nnx.merge(graphdef, params)(x, tables)
 
-    # attention.attention keeps its logits/softmax in float32 even for float64 inputs: ~1e-5 relative.
+    # every op in float64 (softmax included): the tolerance is check_grads' finite-difference error.
     check_grads(f, (params, x), order=1, modes=('rev',), atol=5e-5, rtol=5e-5)
 
 
 def test_linear_accumulates_in_float32():
   """bf16 Linear: bf16 operands, one f32-result dot (AMX on XLA:CPU), bias added in f32, bf16 out."""
   from vggt_occ_jax.models.linear import Linear
-  lin = Linear(64, 8, dtype=jnp.bfloat16, rngs=nnx.Rngs(0))
+  lin = Linear(64, 8, policy=Policy.named('bfloat16'), rngs=nnx.Rngs(0))
   lin.bias[...] = jnp.linspace(-1.0, 1.0, 8)
   x = jax.random.normal(jax.random.key(1), (5, 64), jnp.float32)
   out = lin(x)

@@ -18,6 +18,7 @@ from flax import nnx
 
 from vggt_occ_jax import cli
 from vggt_occ_jax.errors import BadFileError
+from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.models.vggt import params
 
 
@@ -32,7 +33,7 @@ def _npz(path: str, what: str):
 
 
 def verify(args) -> int:
-  model = params.load_aggregator(args.checkpoint, args.config, dtype=jnp.dtype(args.dtype))
+  model = params.load_aggregator(args.checkpoint, args.config, policy=Policy.named(args.dtype))
   inputs, ref = _npz(args.inputs, 'inputs'), _npz(args.reference, 'reference')
   if 'images' not in inputs.files:
     raise BadFileError(f"{args.inputs}: no 'images' array (has {inputs.files})")

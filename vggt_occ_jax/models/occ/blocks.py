@@ -10,6 +10,9 @@
   own projection of the parent feature, so the finer queries keep their position inside the parent.
 - ``upsample2x``: trilinear x2 with half-pixel centres and edge clamping (torch ``F.interpolate(
   mode='trilinear', scale_factor=2, align_corners=False)``), through ``jax.image.resize``.
+
+Dtypes follow a ``precision.Policy``: Linear and depthwise-conv operands in the compute dtype with float
+accumulation; LayerNorm, GELU and the residual (voxel feature) stream in the float dtype.
 """
 
 import dataclasses
@@ -23,6 +26,7 @@ from flax import nnx
 from vggt_occ_jax.config import PadaConfig
 from vggt_occ_jax.models import linear as linear_lib
 from vggt_occ_jax.models.occ.pada import PADA
+from vggt_occ_jax.models.precision import Policy
 
 # 'auto': shifted sums on CPU, lax grouped conv elsewhere; 'conv' / 'shifted' force one (benchmarks).
 DW_IMPL = 'auto'
@@ -44,12 +48,14 @@ def _pad1(x):
 def _shifted_sum(x: jax.Array, kernel: jax.Array) -> jax.Array:
   """Depthwise 3x3x3 'SAME' correlation as 27 shifted multiply-adds: x [B,X,Y,Z,C], kernel [3,3,3,C].
 
-  A fori_loop over the taps keeps one accumulator live (unrolled, XLA:CPU keeps every tap's product); it
-  starts from tap 0, not from zeros (XLA:CPU schedules a constant loop init far too early, a volume each).
+  Products and sum in at least float32, the result in x's dtype. A fori_loop over the taps keeps one
+  accumulator live (unrolled, XLA:CPU keeps every tap's product); it starts from tap 0, not from zeros
+  (XLA:CPU schedules a constant loop init far too early, a volume each).
   """
-  xp, k = _pad1(x), kernel.reshape(27, -1)
-  body = lambda t, acc: acc + _tap(xp, t, x.shape) * k[t]
-  return jax.lax.fori_loop(1, 27, body, _tap(xp, 0, x.shape) * k[0])
+  acc = jnp.promote_types(x.dtype, jnp.float32)
+  xp, k = _pad1(x), kernel.reshape(27, -1).astype(acc)
+  tap = lambda t: _tap(xp, t, x.shape).astype(acc) * k[t]
+  return jax.lax.fori_loop(1, 27, lambda t, total: total + tap(t), tap(0)).astype(x.dtype)
 
 
 @jax.custom_vjp
@@ -82,24 +88,26 @@ class DWConv3d(nnx.Module):
   shifted multiply-adds with a hand-written VJP (only x is kept); elsewhere ``lax.conv``.
   """
 
-  def __init__(self, dim: int, *, dtype=jnp.float32, rngs: nnx.Rngs):
-    self.dtype = dtype
-    self.kernel = nnx.Param(nnx.initializers.lecun_normal()(rngs.params(), (3, 3, 3, 1, dim), jnp.float32))
-    self.bias = nnx.Param(jnp.zeros((dim,), jnp.float32))
+  def __init__(self, dim: int, *, policy: Policy = Policy(), rngs: nnx.Rngs):
+    self.policy = policy
+    init = nnx.initializers.lecun_normal()
+    self.kernel = nnx.Param(init(rngs.params(), (3, 3, 3, 1, dim), policy.param_dtype))
+    self.bias = nnx.Param(jnp.zeros((dim,), policy.param_dtype))
 
   def __call__(self, x: jax.Array) -> jax.Array:
-    x = x.astype(self.dtype)
-    k = self.kernel[...].astype(self.dtype)
+    """-> [B,X,Y,Z,C] in the compute dtype."""
+    cast = self.policy.cast
+    x, k = cast(x), cast(self.kernel[...])
     if DW_IMPL == 'shifted' or (DW_IMPL == 'auto' and jax.default_backend() == 'cpu'):
       y = _dw_shifted_sum(x, k[:, :, :, 0])
     else:
       y = jax.lax.conv_general_dilated(x, k, (1, 1, 1), 'SAME', dimension_numbers=('NDHWC', 'DHWIO', 'NDHWC'),
-                                       feature_group_count=x.shape[-1])
-    return y + self.bias[...].astype(self.dtype)
+                                       feature_group_count=x.shape[-1], preferred_element_type=self.policy.float_dtype)
+    return cast(y + cast(self.bias[...]))
 
 
-def dwconv3d(dim: int, *, dtype, rngs: nnx.Rngs) -> DWConv3d:
-  return DWConv3d(dim, dtype=dtype, rngs=rngs)
+def dwconv3d(dim: int, *, policy: Policy = Policy(), rngs: nnx.Rngs) -> DWConv3d:
+  return DWConv3d(dim, policy=policy, rngs=rngs)
 
 
 def _slab_size(nx: int, per_slice: int, chunk: int) -> int:
@@ -126,28 +134,31 @@ def map_slabs(fn, x: jax.Array, chunk: int | None) -> jax.Array:
 class ConvBlock3d(nnx.Module):
   """x + W2 GELU(W1 LN(DWConv3d(x))) on [B,X,Y,Z,C]; the per-voxel LN-MLP runs in slabs of ``chunk`` voxels."""
 
-  def __init__(self, dim: int, *, mlp_ratio: float, chunk: int | None = None, dtype=jnp.float32, rngs: nnx.Rngs):
+  def __init__(self, dim: int, *, mlp_ratio: float, chunk: int | None = None, policy: Policy = Policy(),
+               rngs: nnx.Rngs):
     hidden = int(dim * mlp_ratio)
-    self.chunk = chunk
-    self.dw = dwconv3d(dim, dtype=dtype, rngs=rngs)
-    self.norm = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
-    self.fc1 = linear_lib.Linear(dim, hidden, dtype=dtype, rngs=rngs)
-    self.fc2 = linear_lib.Linear(hidden, dim, dtype=dtype, rngs=rngs)
+    self.chunk, self.policy = chunk, policy
+    self.dw = dwconv3d(dim, policy=policy, rngs=rngs)
+    self.norm = policy.layer_norm(dim, epsilon=1e-6, rngs=rngs)
+    self.fc1 = linear_lib.Linear(dim, hidden, policy=policy, rngs=rngs)
+    self.fc2 = linear_lib.Linear(hidden, dim, policy=policy, rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
-    mlp = lambda y: self.fc2(jax.nn.gelu(self.fc1(self.norm(y))))
-    return x + map_slabs(mlp, self.dw(x), self.chunk)
+    mlp = lambda y: self.fc2(jax.nn.gelu(self.policy.to_float(self.fc1(self.norm(y)))))
+    return self.policy.to_float(x) + map_slabs(mlp, self.dw(x), self.chunk)
 
 
 class FFN(nnx.Module):
-  """x + W2 GELU(W1 x) on [..., C]."""
+  """x + W2 GELU(W1 x) on [..., C] (float out)."""
 
-  def __init__(self, dim: int, *, ratio: float, dtype=jnp.float32, rngs: nnx.Rngs):
-    self.fc1 = linear_lib.Linear(dim, int(dim * ratio), dtype=dtype, rngs=rngs)
-    self.fc2 = linear_lib.Linear(int(dim * ratio), dim, dtype=dtype, rngs=rngs)
+  def __init__(self, dim: int, *, ratio: float, policy: Policy = Policy(), rngs: nnx.Rngs):
+    self.policy = policy
+    self.fc1 = linear_lib.Linear(dim, int(dim * ratio), policy=policy, rngs=rngs)
+    self.fc2 = linear_lib.Linear(int(dim * ratio), dim, policy=policy, rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
-    return x + self.fc2(jax.nn.gelu(self.fc1(x)))
+    to_float = self.policy.to_float
+    return to_float(x) + self.fc2(jax.nn.gelu(to_float(self.fc1(x))))
 
 
 class CrossBlock(nnx.Module):
@@ -158,12 +169,12 @@ class CrossBlock(nnx.Module):
   """
 
   def __init__(self, dim: int, *, num_levels: int, pada: PadaConfig, ffn_ratio: float, chunk: int | None,
-               dtype=jnp.float32, rngs: nnx.Rngs):
+               policy: Policy = Policy(), rngs: nnx.Rngs):
     self.chunk = chunk
-    self.attn = PADA(dim, num_levels=num_levels, dtype=dtype, rngs=rngs, **dataclasses.asdict(pada))
-    self.norm1 = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
-    self.ffn = FFN(dim, ratio=ffn_ratio, dtype=dtype, rngs=rngs)
-    self.norm2 = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
+    self.attn = PADA(dim, num_levels=num_levels, policy=policy, rngs=rngs, **dataclasses.asdict(pada))
+    self.norm1 = policy.layer_norm(dim, epsilon=1e-6, rngs=rngs)
+    self.ffn = FFN(dim, ratio=ffn_ratio, policy=policy, rngs=rngs)
+    self.norm2 = policy.layer_norm(dim, epsilon=1e-6, rngs=rngs)
 
   def __call__(self, x, ref_points, features: Sequence[jax.Array], camera):
     q = self.attn(x.reshape(x.shape[0], -1, x.shape[-1]), ref_points, features, camera)
@@ -184,11 +195,11 @@ class PatchSplit(nnx.Module):
   slabs of ``chunk`` coarse voxels x 8.
   """
 
-  def __init__(self, in_dim: int, out_dim: int, *, chunk: int | None = None, dtype=jnp.float32,
+  def __init__(self, in_dim: int, out_dim: int, *, chunk: int | None = None, policy: Policy = Policy(),
                rngs: nnx.Rngs):
     self.out_dim, self.chunk = out_dim, chunk
-    self.proj = linear_lib.Linear(in_dim, 8 * out_dim, dtype=dtype, rngs=rngs)
-    self.norm = nnx.LayerNorm(out_dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
+    self.proj = linear_lib.Linear(in_dim, 8 * out_dim, policy=policy, rngs=rngs)
+    self.norm = policy.layer_norm(out_dim, epsilon=1e-6, rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
     def children(v):  # [..., C] -> [..., 8 C'], each child normalised

@@ -21,6 +21,7 @@ from vggt_occ_jax.geometry.voxels import voxel_centers
 from vggt_occ_jax.models import linear as linear_lib
 from vggt_occ_jax.models.occ.blocks import ConvBlock3d, CrossBlock, PatchSplit, map_slabs
 from vggt_occ_jax.models.occ.fusion import Fusion
+from vggt_occ_jax.models.precision import Policy
 
 
 def scale_grids(grid_size: Sequence[int], num_scales: int) -> list[tuple[int, int, int]]:
@@ -34,9 +35,9 @@ def scale_grids(grid_size: Sequence[int], num_scales: int) -> list[tuple[int, in
 class Head(nnx.Module):
   """LayerNorm + Linear(C, num_classes), logits in float32."""
 
-  def __init__(self, dim: int, num_classes: int, *, dtype, rngs: nnx.Rngs):
-    self.norm = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
-    self.fc = linear_lib.Linear(dim, num_classes, dtype=dtype, rngs=rngs)
+  def __init__(self, dim: int, num_classes: int, *, policy: Policy, rngs: nnx.Rngs):
+    self.norm = policy.layer_norm(dim, epsilon=1e-6, rngs=rngs)
+    self.fc = linear_lib.Linear(dim, num_classes, policy=policy, rngs=rngs)
 
   def __call__(self, x):
     return self.fc(self.norm(x)).astype(jnp.float32)
@@ -49,33 +50,33 @@ class OccDecoder(nnx.Module):
   (empty for 'none' / 'add' / 'unet').
   """
 
-  def __init__(self, head: HeadConfig, *, feat_dim: int, num_levels: int, num_classes: int, dtype=jnp.float32,
-               rngs: nnx.Rngs):
+  def __init__(self, head: HeadConfig, *, feat_dim: int, num_levels: int, num_classes: int,
+               policy: Policy = Policy(), rngs: nnx.Rngs):
     dims, blocks = head.dims, head.blocks
     self.grids = scale_grids(head.grid_size, len(dims))
     self.pc_range = head.pc_range
     self.remat = head.remat
     self.chunk = chunk = head.mlp_chunk
-    self.dtype = dtype
+    self.policy = policy
     self.kinds = blocks
-    self.embed = nnx.Param(0.02 * jax.random.normal(rngs.params(), (*self.grids[0], dims[0]), jnp.float32))
+    self.embed = nnx.Param(0.02 * jax.random.normal(rngs.params(), (*self.grids[0], dims[0]), policy.param_dtype))
     scales, splits, fusions, feat_proj, heads = [], [], [], [], []
     for s, (dim, kinds) in enumerate(zip(dims, blocks)):
       layers = []
       for kind in kinds:
         if kind == 'cross':
           layers.append(CrossBlock(dim, num_levels=num_levels, pada=head.pada, ffn_ratio=head.ffn_ratio, chunk=chunk,
-                                   dtype=dtype, rngs=rngs))
+                                   policy=policy, rngs=rngs))
         else:  # 'conv' (config.HeadConfig checks the kinds)
-          layers.append(ConvBlock3d(dim, mlp_ratio=head.conv_mlp_ratio, chunk=chunk, dtype=dtype, rngs=rngs))
+          layers.append(ConvBlock3d(dim, mlp_ratio=head.conv_mlp_ratio, chunk=chunk, policy=policy, rngs=rngs))
       scales.append(nnx.List(layers))
       needs_proj = 'cross' in kinds and feat_dim != dim
-      feat_proj.append(linear_lib.Linear(feat_dim, dim, dtype=dtype, rngs=rngs) if needs_proj else None)
+      feat_proj.append(linear_lib.Linear(feat_dim, dim, policy=policy, rngs=rngs) if needs_proj else None)
       if s:
-        splits.append(PatchSplit(dims[s - 1], dim, chunk=chunk, dtype=dtype, rngs=rngs))
-        fusions.append(Fusion(head.fusion, dims[s - 1], dim, gate_hidden=head.gate_hidden, chunk=chunk, dtype=dtype,
-                              rngs=rngs))
-      heads.append(Head(dim, num_classes, dtype=dtype, rngs=rngs))
+        splits.append(PatchSplit(dims[s - 1], dim, chunk=chunk, policy=policy, rngs=rngs))
+        fusions.append(Fusion(head.fusion, dims[s - 1], dim, gate_hidden=head.gate_hidden, chunk=chunk,
+                              policy=policy, rngs=rngs))
+      heads.append(Head(dim, num_classes, policy=policy, rngs=rngs))
     self.scales, self.splits, self.fusions = nnx.List(scales), nnx.List(splits), nnx.List(fusions)
     self.feat_proj, self.heads = nnx.List(feat_proj), nnx.List(heads)
 
@@ -91,7 +92,7 @@ class OccDecoder(nnx.Module):
 
   def __call__(self, features: Sequence[jax.Array], camera, *, return_gates: bool = False) -> dict:
     b = features[0].shape[0]
-    h = jnp.broadcast_to(self.embed[...].astype(self.dtype), (b, *self.embed.shape))
+    h = jnp.broadcast_to(self.policy.to_float(self.embed[...]), (b, *self.embed.shape))
     logits, gates = [], []
     for s, kinds in enumerate(self.kinds):
       prev = h
@@ -99,7 +100,7 @@ class OccDecoder(nnx.Module):
         h = self.splits[s - 1](prev)
       if 'cross' in kinds:
         proj = self.feat_proj[s]
-        feats = [f.astype(self.dtype) if proj is None else proj(f.astype(self.dtype)) for f in features]
+        feats = [self.policy.cast(f) if proj is None else proj(f) for f in features]
         ref = self.ref_points(s, b)
       for kind, block in zip(kinds, self.scales[s]):
         h = self._run_block(block, h, ref, feats, camera) if kind == 'cross' else self._run_block(block, h)

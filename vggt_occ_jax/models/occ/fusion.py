@@ -13,11 +13,11 @@ The gate is computed and returned at the coarse resolution ([B,X,Y,Z,1 or Cf], N
 """
 
 import jax
-import jax.numpy as jnp
 from flax import nnx
 
 from vggt_occ_jax.models import linear as linear_lib
 from vggt_occ_jax.models.occ.blocks import dwconv3d, map_slabs, upsample2x
+from vggt_occ_jax.models.precision import Policy
 
 VARIANTS = ('none', 'add', 'scalar', 'channel', 'channel_dw', 'unet')
 
@@ -25,11 +25,11 @@ VARIANTS = ('none', 'add', 'scalar', 'channel', 'channel_dw', 'unet')
 class Fusion(nnx.Module):
 
   def __init__(self, variant: str, coarse_dim: int, fine_dim: int, *, gate_hidden: int, chunk: int | None = None,
-               dtype=jnp.float32, rngs: nnx.Rngs):
+               policy: Policy = Policy(), rngs: nnx.Rngs):
     if variant not in VARIANTS:
       raise ValueError(f'fusion {variant!r} not in {VARIANTS}')
     self.variant, self.chunk = variant, chunk
-    lin = lambda i, o: linear_lib.Linear(i, o, dtype=dtype, rngs=rngs)
+    lin = lambda i, o: linear_lib.Linear(i, o, policy=policy, rngs=rngs)
     if variant in ('add', 'scalar', 'channel', 'channel_dw'):
       self.proj = lin(coarse_dim, fine_dim)
     if variant == 'scalar':
@@ -37,14 +37,14 @@ class Fusion(nnx.Module):
     if variant in ('channel', 'channel_dw'):
       self.gate = nnx.Sequential(lin(coarse_dim, gate_hidden), jax.nn.silu, lin(gate_hidden, fine_dim))
     if variant == 'channel_dw':
-      self.smooth = dwconv3d(fine_dim, dtype=dtype, rngs=rngs)
+      self.smooth = dwconv3d(fine_dim, policy=policy, rngs=rngs)
     if variant == 'unet':
-      self.up = nnx.ConvTranspose(coarse_dim, fine_dim, kernel_size=(2, 2, 2), strides=(2, 2, 2), padding='VALID',
-                                  use_bias=False, dtype=dtype, rngs=rngs)
-      self.smooth = nnx.Conv(fine_dim, fine_dim, kernel_size=(3, 3, 3), padding='SAME', use_bias=False,
-                             dtype=dtype, rngs=rngs)
+      self.up = linear_lib.ConvTranspose(coarse_dim, fine_dim, kernel_size=(2, 2, 2), strides=(2, 2, 2),
+                                         padding='VALID', use_bias=False, policy=policy, rngs=rngs)
+      self.smooth = linear_lib.Conv(fine_dim, fine_dim, kernel_size=(3, 3, 3), padding='SAME', use_bias=False,
+                                    policy=policy, rngs=rngs)
     if variant in ('channel_dw', 'unet'):
-      self.norm = nnx.LayerNorm(fine_dim, epsilon=1e-6, dtype=dtype, rngs=rngs)
+      self.norm = policy.layer_norm(fine_dim, epsilon=1e-6, rngs=rngs)
 
   def __call__(self, h_prev: jax.Array, h_curr: jax.Array) -> tuple[jax.Array, jax.Array | None]:
     v = self.variant

@@ -5,7 +5,8 @@
 S = T * num_cameras; the encoder sees all T time steps jointly (VGGT's cross-frame attention), but
 only the current time's cameras (the first ``num_cameras`` frames) go through the neck and are sampled.
 With ``model.encoder.kind == 'dinov2'`` a per-view DINOv2 encoder replaces the aggregator (Table 5).
-``model.dtype == 'bfloat16'``: bf16 compute, float32 parameters; logits always float32.
+``model.dtype`` names the mixed-precision policy (models/precision.py; 'bfloat16': torch-autocast numerics,
+float32 parameters); logits always float32.
 """
 
 import jax
@@ -15,12 +16,10 @@ from flax import nnx
 from vggt_occ_jax.config import ModelConfig
 from vggt_occ_jax.geometry.cameras import PinholeCamera
 from vggt_occ_jax.models.occ.decoder import OccDecoder
+from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.models.vggt.aggregator import Aggregator
 from vggt_occ_jax.models.vggt.dinov2 import DinoEncoder
 from vggt_occ_jax.models.vggt.dpt import DPTHead
-
-DTYPES = dict(float32=jnp.float32, bfloat16=jnp.bfloat16)
-
 
 # Parts of the DPT neck that DPTHead.pyramid never reads (it stops at refinenet2; layer 0's projection feeds only
 # layer1_rn / refinenet1 / the output convs). They stay in the model, so that depth_head weights load, but frozen.
@@ -50,18 +49,18 @@ def trainable_filter(model: ModelConfig):
 class VGGTOcc(nnx.Module):
 
   def __init__(self, model: ModelConfig, *, rngs: nnx.Rngs):
-    dtype = DTYPES[model.dtype]
+    policy = Policy.named(model.dtype)
     enc, agg = model.encoder, model.encoder.aggregator
     if enc.kind == 'vggt':  # frame + global tokens concatenated
       encoder_cls, dim_in = Aggregator, 2 * agg.embed_dim
     else:  # 'dinov2' (config.EncoderConfig checks the kind)
       encoder_cls, dim_in = DinoEncoder, agg.dino_embed_dim
-    self.encoder = encoder_cls(agg, dtype=dtype, remat=enc.remat, rngs=rngs)
+    self.encoder = encoder_cls(agg, policy=policy, remat=enc.remat, rngs=rngs)
     self.layers = enc.layers
     self.frozen = enc.frozen
     self.num_cameras = model.num_cameras
-    self.neck = build_neck(model, dim_in, dtype=dtype, rngs=rngs)
-    self.decoder = build_decoder(model, dtype=dtype, rngs=rngs)
+    self.neck = build_neck(model, dim_in, policy=policy, rngs=rngs)
+    self.decoder = build_decoder(model, policy=policy, rngs=rngs)
 
   def features(self, images: jax.Array) -> tuple[dict, int]:
     """images [B,S,H,W,3] -> (tokens of the current time's cameras {layer: [B,N,P,D]}, patch_start_idx)."""
@@ -80,16 +79,16 @@ class VGGTOcc(nnx.Module):
                     intrinsics[:, :n], lidar2cam[:, :n], return_gates=return_gates)
 
 
-def build_neck(model: ModelConfig, dim_in: int, *, dtype, rngs: nnx.Rngs) -> DPTHead:
+def build_neck(model: ModelConfig, dim_in: int, *, policy: Policy, rngs: nnx.Rngs) -> DPTHead:
   """The DPT neck (VGGT DPTHead layout, so depth_head weights load) over ``model.encoder.layers``."""
   return DPTHead(dim_in, features=model.neck.features, out_channels=model.neck.out_channels,
-                 intermediate_layer_idx=model.encoder.layers, dtype=dtype, rngs=rngs)
+                 intermediate_layer_idx=model.encoder.layers, policy=policy, rngs=rngs)
 
 
-def build_decoder(model: ModelConfig, *, dtype, rngs: nnx.Rngs) -> OccDecoder:
+def build_decoder(model: ModelConfig, *, policy: Policy, rngs: nnx.Rngs) -> OccDecoder:
   """The decoder over the neck's 4 pyramid levels."""
   return OccDecoder(model.head, feat_dim=model.neck.features, num_levels=4, num_classes=model.num_classes,
-                    dtype=dtype, rngs=rngs)
+                    policy=policy, rngs=rngs)
 
 
 def run_head(neck, decoder, tokens, patch_start_idx: int, image_hw, intrinsics, lidar2cam, *,

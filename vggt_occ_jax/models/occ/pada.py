@@ -17,7 +17,8 @@ D = 1 anchor): ``output_proj(mean over the cameras that see p_ref of MSDA_n) + q
   by no camera gets zero slots. Off: the plain average over the cameras that see p_ref.
 
 Static shapes throughout: every query is processed for every camera and masked (no re-batching). Geometry
-(projections, Jacobians, softmax logits) runs in float32 (or wider) whatever ``dtype``; ``query_chunk`` runs
+(projections, Jacobians, softmax logits) runs in float32 (or wider) whatever the policy; its Linear layers and
+matmuls follow ``policy`` (models/precision.py); ``query_chunk`` runs
 the queries in chunks with ``lax.map`` and rematerialisation, bounding memory for 10^5 queries.
 """
 
@@ -32,6 +33,7 @@ from flax import nnx
 from vggt_occ_jax.geometry.cameras import DEPTH_EPS
 from vggt_occ_jax.geometry.jacobian import projection_jacobian, sigma_min
 from vggt_occ_jax.models import linear as linear_lib
+from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.ops.sampling import ms_deform_sample
 
 SIGMA_EPS = 1e-5  # epsilon inside log(sigma_min + eps)
@@ -39,13 +41,13 @@ JACOBIAN_SCALE = 1000.0  # stage 3 embeds flatten(J) * 1000
 _MASKED_LOGIT = -1e9  # finite "minus infinity": fully masked rows stay NaN-free
 
 
-def _mlp(dims: Sequence[int], *, norm: bool, act, dtype, param_dtype, rngs, last_init=None) -> nnx.Sequential:
+def _mlp(dims: Sequence[int], *, norm: bool, act, policy: Policy, rngs, last_init=None) -> nnx.Sequential:
   """Linear-[LayerNorm]-act-Linear."""
   last = {} if last_init is None else last_init
-  layers = [linear_lib.Linear(dims[0], dims[1], dtype=dtype, param_dtype=param_dtype, rngs=rngs)]
+  layers = [linear_lib.Linear(dims[0], dims[1], policy=policy, rngs=rngs)]
   if norm:
-    layers.append(nnx.LayerNorm(dims[1], dtype=dtype, param_dtype=param_dtype, rngs=rngs))
-  layers += [act, linear_lib.Linear(dims[1], dims[2], dtype=dtype, param_dtype=param_dtype, rngs=rngs, **last)]
+    layers.append(policy.layer_norm(dims[1], epsilon=1e-6, rngs=rngs))
+  layers += [act, linear_lib.Linear(dims[1], dims[2], policy=policy, rngs=rngs, **last)]
   return nnx.Sequential(*layers)
 
 
@@ -83,15 +85,15 @@ class PADA(nnx.Module):
   """
 
   def __init__(self, dim: int, *, num_heads: int, num_levels: int, num_points: int, stage1: bool, stage2: bool,
-               stage3: bool, query_chunk: int | None, offset_init_radius: float = 0.5, dtype=jnp.float32,
-               param_dtype=jnp.float32, rngs: nnx.Rngs):
+               stage3: bool, query_chunk: int | None, offset_init_radius: float = 0.5, policy: Policy = Policy(),
+               rngs: nnx.Rngs):
     if dim % num_heads:
       raise ValueError(f'dim {dim} not divisible by num_heads {num_heads}')
     self.dim, self.num_heads, self.num_levels, self.num_points = dim, num_heads, num_levels, num_points
     self.stage1, self.stage2, self.stage3 = stage1, stage2, stage3
-    self.query_chunk, self.dtype = query_chunk, dtype
+    self.query_chunk, self.policy = query_chunk, policy
     hlp = num_heads * num_levels * num_points
-    dense = functools.partial(linear_lib.Linear, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+    dense = functools.partial(linear_lib.Linear, policy=policy, rngs=rngs)
     xavier = nnx.initializers.xavier_uniform()
     zeros = nnx.initializers.zeros_init()
     self.value_proj = dense(dim, dim, kernel_init=xavier, bias_init=zeros)
@@ -99,17 +101,16 @@ class PADA(nnx.Module):
     self.attention_weights = dense(dim, hlp, kernel_init=zeros, bias_init=zeros)  # uniform at init
     if stage1:
       bias = _offsets_3d_bias(num_heads, num_levels, num_points, offset_init_radius)
-      self.offset_mlp = _mlp((dim, dim, hlp * 3), norm=False, act=nnx.silu, dtype=dtype, param_dtype=param_dtype,
-                             rngs=rngs, last_init=dict(kernel_init=zeros, bias_init=_constant(bias)))
+      self.offset_mlp = _mlp((dim, dim, hlp * 3), norm=False, act=nnx.silu, policy=policy, rngs=rngs,
+                             last_init=dict(kernel_init=zeros, bias_init=_constant(bias)))
     else:
       bias = _offsets_2d_bias(num_heads, num_levels, num_points)
       self.sampling_offsets = dense(dim, hlp * 2, kernel_init=zeros, bias_init=_constant(bias))
     if stage2:
-      self.bias_scale = nnx.Param(jnp.full((num_heads, num_levels), 0.1, param_dtype))
+      self.bias_scale = nnx.Param(jnp.full((num_heads, num_levels), 0.1, policy.param_dtype))
     if stage3:
-      self.geo_mlp = _mlp((6, dim, dim), norm=True, act=nnx.relu, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
-      self.gate_mlp = _mlp((2 * dim, dim, dim), norm=True, act=nnx.relu, dtype=dtype, param_dtype=param_dtype,
-                           rngs=rngs)
+      self.geo_mlp = _mlp((6, dim, dim), norm=True, act=nnx.relu, policy=policy, rngs=rngs)
+      self.gate_mlp = _mlp((2 * dim, dim, dim), norm=True, act=nnx.relu, policy=policy, rngs=rngs)
 
   # ----------------------------------------------------------------------------------------------- pieces
   def sampling_points(self, query: jax.Array, ref_points: jax.Array) -> jax.Array:
@@ -133,16 +134,18 @@ class PADA(nnx.Module):
     """Stage 3 gate logits [B, N, Q, C] from f [B, Q, C] and the detached J at p_ref [B, N, Q, 2, 3]."""
     b, n, q = seen.shape
     jac = jnp.where(seen[..., None, None], jax.lax.stop_gradient(jac_ref), 0)  # unseen cameras: J := 0
-    geo_hidden = (jac.reshape(b, n, q, 6) * JACOBIAN_SCALE).astype(self.dtype)
+    cast = self.policy.cast
+    mm = lambda a, w: jnp.matmul(cast(a), cast(w), preferred_element_type=self.policy.float_dtype)
+    geo_hidden = jac.reshape(b, n, q, 6) * JACOBIAN_SCALE
     for layer in self.geo_mlp.layers[:-1]:
       geo_hidden = layer(geo_hidden)
     geo_out, first = self.geo_mlp.layers[-1], self.gate_mlp.layers[0]
-    kernel = first.kernel[...].astype(self.dtype)
-    w_geo, w_gate = geo_out.kernel[...].astype(self.dtype), kernel[self.dim:]
+    kernel = first.kernel[...]
+    w_geo, w_gate = geo_out.kernel[...], kernel[self.dim:]
     # Linear on [f || g_n] with g_n = W_geo h_n + b_geo: the f half once per query; MLP_geo's last Linear and
     # the g half act as one matrix W_geo W_g (same function and gradients): one C x C product per camera.
-    bias = geo_out.bias[...].astype(self.dtype) @ w_gate + first.bias[...].astype(self.dtype)
-    hidden = (query.astype(self.dtype) @ kernel[: self.dim])[:, None] + geo_hidden @ (w_geo @ w_gate) + bias
+    bias = mm(geo_out.bias[...], w_gate) + cast(first.bias[...])
+    hidden = cast(mm(query, kernel[: self.dim])[:, None] + mm(geo_hidden, mm(w_geo, w_gate)) + bias)
     for layer in self.gate_mlp.layers[1:]:
       hidden = layer(hidden)
     return hidden
@@ -160,7 +163,7 @@ class PADA(nnx.Module):
     b, n = features[0].shape[:2]
     shapes = tuple((int(f.shape[2]), int(f.shape[3])) for f in features)
     flat = jnp.concatenate([f.reshape(b, n, -1, self.dim) for f in features], axis=2)
-    value = self.value_proj(flat.astype(self.dtype))
+    value = self.value_proj(flat)
     value = value.reshape(b * n, flat.shape[2], self.num_heads, self.dim // self.num_heads)
     ref_points = ref_points.astype(jnp.promote_types(ref_points.dtype, jnp.float32))
     chunk = self.query_chunk if query_chunk is None else query_chunk
@@ -239,7 +242,7 @@ class PADA(nnx.Module):
       weight = seen_f / jnp.maximum(jnp.sum(seen_f, axis=1, keepdims=True), 1.0)
     slots = jnp.sum(weight * sampled.astype(acc), axis=1)
     aux['camera_weight'] = jnp.mean(weight, -1)
-    out = self.output_proj(slots.astype(self.dtype)) + query
+    out = self.output_proj(slots) + query
     return out.astype(query.dtype), aux
 
 

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.models.vggt import layers as layers_lib
 from vggt_occ_jax.models.vggt import rope as rope_lib
 from vggt_occ_jax.models.vggt.config import AggregatorConfig
@@ -33,19 +34,19 @@ def _special_tokens(token: jax.Array, b: int, s: int) -> jax.Array:
 
 
 class Aggregator(nnx.Module):
-  """VGGT aggregator. Params float32; `dtype` is the compute dtype; `remat` checkpoints every block."""
+  """VGGT aggregator. Dtypes from `policy` (precision.py); `remat` checkpoints every block."""
 
-  def __init__(self, cfg: AggregatorConfig, *, dtype=jnp.float32, remat: bool = False, rngs: nnx.Rngs):
-    self.cfg, self.dtype, self.remat = cfg, dtype, remat
+  def __init__(self, cfg: AggregatorConfig, *, policy: Policy = Policy(), remat: bool = False, rngs: nnx.Rngs):
+    self.cfg, self.policy, self.remat = cfg, policy, remat
     c, r = cfg.embed_dim, cfg.num_register_tokens
-    self.patch_embed = DinoViT(cfg, dtype=dtype, remat=remat, rngs=rngs)
+    self.patch_embed = DinoViT(cfg, policy=policy, remat=remat, rngs=rngs)
     normal = nnx.initializers.normal(1e-6)
-    self.camera_token = nnx.Param(normal(rngs.params(), (1, 2, 1, c), jnp.float32))
-    self.register_token = nnx.Param(normal(rngs.params(), (1, 2, r, c), jnp.float32))
+    self.camera_token = nnx.Param(normal(rngs.params(), (1, 2, 1, c), policy.param_dtype))
+    self.register_token = nnx.Param(normal(rngs.params(), (1, 2, r, c), policy.param_dtype))
     make = lambda rr: layers_lib.Block(
       c, cfg.num_heads, mlp_ratio=cfg.mlp_ratio, qkv_bias=cfg.qkv_bias, proj_bias=cfg.proj_bias,
       ffn_bias=cfg.ffn_bias, qk_norm=cfg.qk_norm, init_values=cfg.init_values, norm_eps=1e-5,
-      kernel_init=layers_lib.TORCH_LINEAR_INIT, dtype=dtype, rngs=rr)
+      kernel_init=layers_lib.TORCH_LINEAR_INIT, policy=policy, rngs=rr)
     self.frame_blocks = layers_lib.stacked(cfg.depth, make, rngs)
     self.global_blocks = layers_lib.stacked(cfg.depth, make, rngs)
 
@@ -56,7 +57,8 @@ class Aggregator(nnx.Module):
   def __call__(self, images: jax.Array, layers: Sequence[int] | None = None) -> tuple[list[jax.Array], int]:
     """images [B,S,H,W,3] in [0,1] (H, W multiples of patch_size) -> ([B,S,P,2C] per requested layer, 5).
 
-    layers: indices into the `depth` outputs (negative from the end); None = all. Outputs are in `dtype`.
+    layers: indices into the `depth` outputs (negative from the end); None = all. Outputs are in the policy's
+    float dtype (the residual stream, as under torch autocast).
     """
     cfg = self.cfg
     b, s, h, w, _ = images.shape
@@ -65,7 +67,7 @@ class Aggregator(nnx.Module):
     patches, _ = self.patch_embed(normalize_images(images).reshape(b * s, h, w, 3))
     patches = patches[:, self.patch_embed.num_register_tokens + 1:]
     specials = [_special_tokens(t[...], b, s) for t in (self.camera_token, self.register_token)]
-    x = jnp.concatenate([t.astype(self.dtype) for t in specials] + [patches.astype(self.dtype)], axis=1)
+    x = jnp.concatenate([self.policy.to_float(t) for t in [*specials, patches]], axis=1)
     n_tok, c = x.shape[1], x.shape[2]
 
     pos = rope_lib.token_positions((hp, wp), cfg.patch_start_idx)

@@ -5,7 +5,9 @@ Scale 1/sqrt(hd), no mask, no dropout (torch's F.scaled_dot_product_attention de
 
 Implementations (``impl``):
 - ``"reference"``: one einsum + fp32 softmax + einsum; materialises [B, heads, N, N] logits.
-- ``"chunked"``: the same maths in blocks (``lax.map``), scale folded into q, exp in fp32. The forward
+- ``"chunked"``: the same maths in blocks (``lax.map``), logits scaled and exponentiated in fp32 (as torch's
+  CPU flash kernel: folding the scale into bf16 q would round q twice, +7% max error on the autocast fixture
+  at head dim 32). The forward
   steps over (head, query block) pairs with ~12 MB of fp32 logits each; the softmax denominator comes out
   of the PV matmul (a column of ones appended to v), so XLA:CPU fuses each step (dot, max, exp, dot) into one
   kernel, and the normalisation is applied to the [n, hd] output. O(n N) memory, no [N, N] round trips
@@ -75,15 +77,15 @@ def _acc(dtype) -> jnp.dtype:
 
 
 def _block_forward(q: jax.Array, k: jax.Array, v1: jax.Array) -> tuple[jax.Array, jax.Array]:
-  """One head's query block: q [B, n, hd] (pre-scaled), k [B, N, hd], v1 [B, N, hd + e] = [v | 1 | 0...].
+  """One head's query block: q [B, n, hd], k [B, N, hd], v1 [B, N, hd + e] = [v | 1 | 0...].
 
-  -> (softmax(q k^T) v [B, n, hd], logsumexp [B, n]), both in the accumulation dtype. The softmax
-  denominator is the matmul's column of ones, so XLA:CPU fuses the whole block (dot, max, exp, dot) into one
-  kernel and the [n, N] probabilities are read once.
+  -> (softmax(q k^T / sqrt(hd)) v [B, n, hd], logsumexp [B, n]), both in the accumulation dtype. The softmax
+  denominator is the matmul's column of ones, so XLA:CPU fuses the whole block (dot, scale, max, exp, dot)
+  into one kernel and the [n, N] probabilities are read once.
   """
   acc = _acc(q.dtype)
   hd = q.shape[-1]
-  s = jnp.einsum('bqd,bkd->bqk', q, k, preferred_element_type=acc)
+  s = jnp.einsum('bqd,bkd->bqk', q, k, preferred_element_type=acc) * (1.0 / math.sqrt(hd))
   m = jnp.max(s, axis=-1)
   o = jnp.einsum('bqk,bkd->bqd', jnp.exp(s - m[..., None]).astype(v1.dtype), v1, preferred_element_type=acc)
   denom = o[..., hd]
@@ -93,14 +95,15 @@ def _block_forward(q: jax.Array, k: jax.Array, v1: jax.Array) -> tuple[jax.Array
 def _block_backward(q, k, v, out, lse, dout):
   """Gradients of one query block of every head: (dq [H, B, n, hd], dk, dv [H, B, N, hd]), accumulation dtype.
 
-  p = exp(q k^T - lse) is recomputed; ds = p * (dout v^T - rowsum(dout * out)).
+  With scale = 1 / sqrt(hd), p = exp(scale q k^T - lse) is recomputed; ds = scale p (dout v^T - rowsum(dout out)).
   """
   acc = _acc(q.dtype)
-  p = jnp.exp(jnp.einsum('bhqd,bhkd->bhqk', q, k, preferred_element_type=acc) - lse[..., None])
+  scale = 1.0 / math.sqrt(q.shape[-1])
+  p = jnp.exp(jnp.einsum('bhqd,bhkd->bhqk', q, k, preferred_element_type=acc) * scale - lse[..., None])
   dv = jnp.einsum('bhqk,bhqd->bhkd', p.astype(v.dtype), dout.astype(v.dtype), preferred_element_type=acc)
   dp = jnp.einsum('bhqd,bhkd->bhqk', dout.astype(v.dtype), v, preferred_element_type=acc)
   delta = jnp.sum(dout.astype(acc) * out, axis=-1, keepdims=True)
-  ds = (p * (dp - delta)).astype(q.dtype)
+  ds = (p * (dp - delta) * scale).astype(q.dtype)
   dq = jnp.einsum('bhqk,bhkd->bhqd', ds, k, preferred_element_type=acc)
   dk = jnp.einsum('bhqk,bhqd->bhkd', ds, q, preferred_element_type=acc)
   return dq, dk, dv
@@ -180,10 +183,8 @@ def _query_block(batch_heads: int, n: int, block_bytes: int) -> int:
 
 def attention_chunked(q: jax.Array, k: jax.Array, v: jax.Array, *, block: int | None = None) -> jax.Array:
   """Query-blocked exact attention; ``block`` queries per forward step (default: from _FWD_BLOCK_BYTES)."""
-  b, n, h, d = q.shape
-  dtype = q.dtype
+  b, n, h, _ = q.shape
   qt, kt, vt = (x.transpose(2, 0, 1, 3) for x in (q, k, v))  # head-major [H, B, N, hd]
-  qt = (qt.astype(_acc(dtype)) * (1.0 / math.sqrt(d))).astype(dtype)
   fwd = min(block or _query_block(b, k.shape[1], _FWD_BLOCK_BYTES), n)
   bwd = min(_query_block(b * h, k.shape[1], _BWD_BLOCK_BYTES), n)
   return _blocked(qt, kt, vt, fwd, bwd).transpose(1, 2, 0, 3)

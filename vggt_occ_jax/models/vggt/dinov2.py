@@ -19,6 +19,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from vggt_occ_jax.models import linear as linear_lib
+from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.models.vggt import layers as layers_lib
 from vggt_occ_jax.models.vggt.config import AggregatorConfig
 from vggt_occ_jax.models.vggt.pos_embed import interpolate_pos_embed
@@ -45,13 +47,12 @@ def resolve_layers(layers: Sequence[int] | None, depth: int) -> tuple[int, ...]:
 
 
 class PatchEmbed(nnx.Module):
-  """Conv2d(3, C, k=p, s=p) on [N,H,W,3] -> tokens [N, hp*wp, C] in row-major (y*wp + x) order."""
+  """Conv2d(3, C, k=p, s=p) on [N,H,W,3] -> tokens [N, hp*wp, C] (compute dtype), row-major (y*wp + x) order."""
 
-  def __init__(self, patch_size: int, dim: int, *, dtype, rngs: nnx.Rngs):
+  def __init__(self, patch_size: int, dim: int, *, policy: Policy, rngs: nnx.Rngs):
     self.patch_size = patch_size
-    self.proj = nnx.Conv(3, dim, (patch_size, patch_size), strides=patch_size, padding='VALID',
-                         kernel_init=layers_lib.TORCH_LINEAR_INIT, dtype=dtype, param_dtype=jnp.float32,
-                         rngs=rngs)
+    self.proj = linear_lib.Conv(3, dim, (patch_size, patch_size), strides=patch_size, padding='VALID',
+                                kernel_init=layers_lib.TORCH_LINEAR_INIT, policy=policy, rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
     n, h, w, _ = x.shape
@@ -62,47 +63,48 @@ class PatchEmbed(nnx.Module):
 
 
 class DinoViT(nnx.Module):
-  """DINOv2 ViT-*/14 with registers on ImageNet-normalised images [N,H,W,3]."""
+  """DINOv2 ViT-*/14 with registers on ImageNet-normalised images [N,H,W,3]; tokens in the policy's float dtype."""
 
-  def __init__(self, cfg: AggregatorConfig, *, dtype=jnp.float32, remat: bool = False, rngs: nnx.Rngs):
+  def __init__(self, cfg: AggregatorConfig, *, policy: Policy = Policy(), remat: bool = False, rngs: nnx.Rngs):
     dim, r = cfg.dino_embed_dim, cfg.num_register_tokens
-    self.dtype, self.remat = dtype, remat
+    self.policy, self.remat = policy, remat
     self.num_register_tokens = r
-    self.patch_embed = PatchEmbed(cfg.patch_size, dim, dtype=dtype, rngs=rngs)
+    self.patch_embed = PatchEmbed(cfg.patch_size, dim, policy=policy, rngs=rngs)
     grid = cfg.img_size // cfg.patch_size
-    init = nnx.initializers
-    self.cls_token = nnx.Param(init.normal(1e-6)(rngs.params(), (1, 1, dim), jnp.float32))
-    self.pos_embed = nnx.Param(init.truncated_normal(0.02)(rngs.params(), (1, 1 + grid * grid, dim), jnp.float32))
-    self.register_tokens = nnx.Param(init.normal(1e-6)(rngs.params(), (1, r, dim), jnp.float32)) if r else None
+    init, pdt = nnx.initializers, policy.param_dtype
+    self.cls_token = nnx.Param(init.normal(1e-6)(rngs.params(), (1, 1, dim), pdt))
+    self.pos_embed = nnx.Param(init.truncated_normal(0.02)(rngs.params(), (1, 1 + grid * grid, dim), pdt))
+    self.register_tokens = nnx.Param(init.normal(1e-6)(rngs.params(), (1, r, dim), pdt)) if r else None
     # Unused at inference (masks=None), as upstream; kept so the parameter set equals the torch state_dict.
-    self.mask_token = nnx.Param(jnp.zeros((1, dim), jnp.float32))
+    self.mask_token = nnx.Param(jnp.zeros((1, dim), pdt))
     self.blocks = layers_lib.stacked(cfg.dino_depth, lambda rr: layers_lib.Block(
       dim, cfg.dino_num_heads, mlp_ratio=cfg.dino_mlp_ratio, qkv_bias=cfg.qkv_bias, proj_bias=cfg.proj_bias,
       ffn_bias=cfg.ffn_bias, qk_norm=False, init_values=cfg.dino_init_values, norm_eps=1e-6,
-      kernel_init=layers_lib.DINO_LINEAR_INIT, dtype=dtype, rngs=rr), rngs)
-    self.norm = nnx.LayerNorm(dim, epsilon=1e-6, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+      kernel_init=layers_lib.DINO_LINEAR_INIT, policy=policy, rngs=rr), rngs)
+    self.norm = policy.layer_norm(dim, epsilon=1e-6, rngs=rngs)
 
   @property
   def depth(self) -> int:
     return jax.tree.leaves(nnx.state(self.blocks))[0].shape[0]
 
   def prepare_tokens(self, x: jax.Array) -> jax.Array:
-    """[N,H,W,3] -> [N, 1 + R + hp*wp, C]: [cls, registers, patches], pos-embed on cls and patches."""
+    """[N,H,W,3] -> [N, 1 + R + hp*wp, C] float: [cls, registers, patches], pos-embed on cls and patches."""
     n, h, w, _ = x.shape
     p = self.patch_embed.patch_size
-    tokens = self.patch_embed(x)
-    cls = jnp.broadcast_to(self.cls_token[...], (n, 1, tokens.shape[-1])).astype(tokens.dtype)
-    pos = interpolate_pos_embed(self.pos_embed[...], (h // p, w // p), (h, w)).astype(tokens.dtype)
+    to_float = self.policy.to_float
+    tokens = to_float(self.patch_embed(x))
+    cls = jnp.broadcast_to(to_float(self.cls_token[...]), (n, 1, tokens.shape[-1]))
+    pos = to_float(interpolate_pos_embed(self.pos_embed[...], (h // p, w // p), (h, w)))
     tokens = jnp.concatenate([cls, tokens], axis=1) + pos
     parts = [tokens[:, :1]]
     if self.register_tokens is not None:
-      reg = self.register_tokens[...].astype(tokens.dtype)
+      reg = to_float(self.register_tokens[...])
       parts.append(jnp.broadcast_to(reg, (n, *reg.shape[1:])))
     return jnp.concatenate([*parts, tokens[:, 1:]], axis=1)
 
   def __call__(self, x: jax.Array, keep: Sequence[int] = ()) -> tuple[jax.Array, jax.Array]:
     """x [N,H,W,3] normalised -> (norm(final tokens) [N,T,C], norm(kept block outputs) [len(keep),N,T,C])."""
-    tokens = self.prepare_tokens(x.astype(self.dtype))
+    tokens = self.prepare_tokens(self.policy.to_float(x))
     out, kept = layers_lib.run_stacked(self.blocks, tokens, keep=keep, remat=self.remat)
     return self.norm(out), self.norm(kept)
 
@@ -110,9 +112,9 @@ class DinoViT(nnx.Module):
 class DinoEncoder(nnx.Module):
   """Per-view DINOv2 encoder with the Aggregator's interface (no cross-view attention)."""
 
-  def __init__(self, cfg: AggregatorConfig, *, dtype=jnp.float32, remat: bool = False, rngs: nnx.Rngs):
+  def __init__(self, cfg: AggregatorConfig, *, policy: Policy = Policy(), remat: bool = False, rngs: nnx.Rngs):
     self.cfg = cfg
-    self.patch_embed = DinoViT(cfg, dtype=dtype, remat=remat, rngs=rngs)
+    self.patch_embed = DinoViT(cfg, policy=policy, remat=remat, rngs=rngs)
 
   def __call__(self, images: jax.Array, layers: Sequence[int] | None = None) -> tuple[list[jax.Array], int]:
     """images [B,S,H,W,3] in [0,1] -> (list of [B,S,1+R+hp*wp,C], patch_start_idx = 1 + R)."""

@@ -13,6 +13,11 @@ Token indexing (`tokens` argument of `__call__` / `pyramid`): either the FULL pe
 Mapping {layer number: [B,S,P,2C]} holding at least the consumed layers, e.g.
 `dict(zip(layers, aggregator(images, layers)[0]))` when the aggregator returned only the consumed layers.
 A shorter Sequence is an error (not silently re-aligned).
+
+Precision (`precision.Policy`, torch autocast's): the shared LayerNorm in the float dtype; every conv with
+compute-dtype operands and float accumulation, its result in the compute dtype; the UV pos-embed added in
+the float dtype (a bf16 map plus the float32 table is float32 in torch too); ReLU / sums on conv results in
+their dtype; bilinear resizes computed in float and returned in their input's dtype; activations in float32.
 """
 
 from __future__ import annotations
@@ -24,6 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from vggt_occ_jax.models import linear as linear_lib
+from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.models.vggt.layers import TORCH_LINEAR_INIT
 
 _ACTIVATIONS = {
@@ -70,7 +77,12 @@ def _align_corners_taps(n_in: int, n_out: int):
 
 
 def resize_bilinear_align_corners(x: jax.Array, size: tuple[int, int]) -> jax.Array:
-  """[N, h, w, C] -> [N, *size, C], F.interpolate(mode='bilinear', align_corners=True) (width, then height)."""
+  """[N, h, w, C] -> [N, *size, C], F.interpolate(mode='bilinear', align_corners=True) (width, then height).
+
+  Computed in at least float32, returned in x's dtype.
+  """
+  dtype = x.dtype
+  x = x.astype(jnp.promote_types(dtype, jnp.float32))
   for axis, n_out in ((2, size[1]), (1, size[0])):
     n_in = x.shape[axis]
     if n_in == n_out:
@@ -80,16 +92,16 @@ def resize_bilinear_align_corners(x: jax.Array, size: tuple[int, int]) -> jax.Ar
     shape[axis] = n_out
     lam = jnp.asarray(lam.reshape(shape), x.dtype)
     x = jnp.take(x, i0, axis=axis) * (1 - lam) + jnp.take(x, i1, axis=axis) * lam
-  return x
+  return x.astype(dtype)
 
 
 # --- layers ---------------------------------------------------------------------------------------------------
 
-def _conv(cin, cout, k, *, bias=True, stride=1, dtype, rngs):
+def _conv(cin, cout, k, *, bias=True, stride=1, policy: Policy, rngs):
   """torch Conv2d(k, stride, padding k//2) in NHWC (symmetric padding, so stride 2 matches torch)."""
   pad = k // 2
-  return nnx.Conv(cin, cout, (k, k), (stride, stride), padding=((pad, pad), (pad, pad)), use_bias=bias,
-                  kernel_init=TORCH_LINEAR_INIT, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+  return linear_lib.Conv(cin, cout, (k, k), (stride, stride), padding=((pad, pad), (pad, pad)), use_bias=bias,
+                         kernel_init=TORCH_LINEAR_INIT, policy=policy, rngs=rngs)
 
 
 class Identity(nnx.Module):
@@ -100,24 +112,25 @@ class Identity(nnx.Module):
 class PatchUpsample(nnx.Module):
   """torch ConvTranspose2d(k, stride=k, padding=0) as an einsum + depth-to-space; kernel [k, k, I, O]."""
 
-  def __init__(self, cin: int, cout: int, k: int, *, dtype, rngs: nnx.Rngs):
-    self.k, self.dtype = k, dtype
-    self.kernel = nnx.Param(TORCH_LINEAR_INIT(rngs.params(), (k, k, cin, cout), jnp.float32))
-    self.bias = nnx.Param(jnp.zeros((cout,), jnp.float32))
+  def __init__(self, cin: int, cout: int, k: int, *, policy: Policy, rngs: nnx.Rngs):
+    self.k, self.policy = k, policy
+    self.kernel = nnx.Param(TORCH_LINEAR_INIT(rngs.params(), (k, k, cin, cout), policy.param_dtype))
+    self.bias = nnx.Param(jnp.zeros((cout,), policy.param_dtype))
 
-  def __call__(self, x: jax.Array) -> jax.Array:  # [N, h, w, I] -> [N, k*h, k*w, O]
+  def __call__(self, x: jax.Array) -> jax.Array:  # [N, h, w, I] -> [N, k*h, k*w, O] in the compute dtype
     n, h, w, _ = x.shape
-    kernel = self.kernel[...].astype(self.dtype)
-    y = jnp.einsum('nhwc,ijco->nhiwjo', x.astype(self.dtype), kernel)
-    return y.reshape(n, h * self.k, w * self.k, -1) + self.bias[...].astype(self.dtype)
+    cast = self.policy.cast
+    y = jnp.einsum('nhwc,ijco->nhiwjo', cast(x), cast(self.kernel[...]),
+                   preferred_element_type=self.policy.float_dtype)
+    return cast(y.reshape(n, h * self.k, w * self.k, -1) + cast(self.bias[...]))
 
 
 class ResidualConvUnit(nnx.Module):
   """conv2(relu(conv1(relu(x)))) + relu(x): upstream's in-place ReLU also rewrites the skip input."""
 
-  def __init__(self, features: int, *, dtype, rngs: nnx.Rngs):
-    self.conv1 = _conv(features, features, 3, dtype=dtype, rngs=rngs)
-    self.conv2 = _conv(features, features, 3, dtype=dtype, rngs=rngs)
+  def __init__(self, features: int, *, policy: Policy, rngs: nnx.Rngs):
+    self.conv1 = _conv(features, features, 3, policy=policy, rngs=rngs)
+    self.conv2 = _conv(features, features, 3, policy=policy, rngs=rngs)
 
   def __call__(self, x: jax.Array) -> jax.Array:
     x = jax.nn.relu(x)
@@ -127,10 +140,10 @@ class ResidualConvUnit(nnx.Module):
 class FeatureFusionBlock(nnx.Module):
   """out_conv(resize(RCU2(x0 + RCU1(x1)))), bilinear align_corners to `size` (default int(2h), int(2w))."""
 
-  def __init__(self, features: int, *, has_residual: bool = True, dtype, rngs: nnx.Rngs):
-    self.resConfUnit1 = ResidualConvUnit(features, dtype=dtype, rngs=rngs) if has_residual else None
-    self.resConfUnit2 = ResidualConvUnit(features, dtype=dtype, rngs=rngs)
-    self.out_conv = _conv(features, features, 1, dtype=dtype, rngs=rngs)
+  def __init__(self, features: int, *, has_residual: bool = True, policy: Policy, rngs: nnx.Rngs):
+    self.resConfUnit1 = ResidualConvUnit(features, policy=policy, rngs=rngs) if has_residual else None
+    self.resConfUnit2 = ResidualConvUnit(features, policy=policy, rngs=rngs)
+    self.out_conv = _conv(features, features, 1, policy=policy, rngs=rngs)
 
   def __call__(self, x: jax.Array, skip: jax.Array | None = None, size: tuple[int, int] | None = None):
     if skip is not None:
@@ -143,23 +156,23 @@ class FeatureFusionBlock(nnx.Module):
 class Scratch(nnx.Module):
   """DPT's `scratch`: the layer*_rn convs, the four fusion blocks and output_conv1 (+ output_conv2)."""
 
-  def __init__(self, out_channels, features: int, *, feature_only: bool, output_dim: int, dtype,
+  def __init__(self, out_channels, features: int, *, feature_only: bool, output_dim: int, policy: Policy,
                rngs: nnx.Rngs):
     for i, c in enumerate(out_channels, start=1):
-      setattr(self, f'layer{i}_rn', _conv(c, features, 3, bias=False, dtype=dtype, rngs=rngs))
+      setattr(self, f'layer{i}_rn', _conv(c, features, 3, bias=False, policy=policy, rngs=rngs))
     for i in range(1, 5):
-      setattr(self, f'refinenet{i}', FeatureFusionBlock(features, has_residual=i != 4, dtype=dtype, rngs=rngs))
+      setattr(self, f'refinenet{i}', FeatureFusionBlock(features, has_residual=i != 4, policy=policy, rngs=rngs))
     conv1_out = features if feature_only else features // 2
-    self.output_conv1 = _conv(features, conv1_out, 3, dtype=dtype, rngs=rngs)
+    self.output_conv1 = _conv(features, conv1_out, 3, policy=policy, rngs=rngs)
     self.output_conv2 = None if feature_only else nnx.Sequential(
-      _conv(conv1_out, 32, 3, dtype=dtype, rngs=rngs), jax.nn.relu,
-      _conv(32, output_dim, 1, dtype=dtype, rngs=rngs))
+      _conv(conv1_out, 32, 3, policy=policy, rngs=rngs), jax.nn.relu,
+      _conv(32, output_dim, 1, policy=policy, rngs=rngs))
 
 
 # --- the head -------------------------------------------------------------------------------------------------
 
 class DPTHead(nnx.Module):
-  """VGGT DPTHead (channel-last). Params float32, compute in `dtype`.
+  """VGGT DPTHead (channel-last). Dtypes from `policy` (see the module docstring).
 
   `__call__(tokens, image_hw, patch_start_idx)`:
     feature_only: [B, S, H/down_ratio, W/down_ratio, features]
@@ -173,29 +186,29 @@ class DPTHead(nnx.Module):
                out_channels: Sequence[int] = (256, 512, 1024, 1024),
                intermediate_layer_idx: Sequence[int] = (4, 11, 17, 23), output_dim: int = 4,
                activation: str = 'inv_log', conf_activation: str = 'expp1', pos_embed: bool = True,
-               feature_only: bool = False, down_ratio: int = 1, dtype=jnp.float32, rngs: nnx.Rngs):
+               feature_only: bool = False, down_ratio: int = 1, policy: Policy = Policy(), rngs: nnx.Rngs):
     if not feature_only and (activation not in _ACTIVATIONS or conf_activation not in _CONF_ACTIVATIONS):
       raise ValueError(f'unsupported activation {activation!r} / {conf_activation!r}')
-    self.patch_size, self.down_ratio, self.dtype = patch_size, down_ratio, dtype
+    self.patch_size, self.down_ratio, self.policy = patch_size, down_ratio, policy
     self.intermediate_layer_idx = tuple(intermediate_layer_idx)
     self.activation, self.conf_activation = activation, conf_activation
     self.pos_embed, self.feature_only = pos_embed, feature_only
     oc = tuple(out_channels)
-    self.norm = nnx.LayerNorm(dim_in, epsilon=1e-5, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
-    self.projects = nnx.List([_conv(dim_in, c, 1, dtype=dtype, rngs=rngs) for c in oc])
+    self.norm = policy.layer_norm(dim_in, epsilon=1e-5, rngs=rngs)
+    self.projects = nnx.List([_conv(dim_in, c, 1, policy=policy, rngs=rngs) for c in oc])
     self.resize_layers = nnx.List([
-      PatchUpsample(oc[0], oc[0], 4, dtype=dtype, rngs=rngs),
-      PatchUpsample(oc[1], oc[1], 2, dtype=dtype, rngs=rngs),
+      PatchUpsample(oc[0], oc[0], 4, policy=policy, rngs=rngs),
+      PatchUpsample(oc[1], oc[1], 2, policy=policy, rngs=rngs),
       Identity(),
-      _conv(oc[3], oc[3], 3, stride=2, dtype=dtype, rngs=rngs),
+      _conv(oc[3], oc[3], 3, stride=2, policy=policy, rngs=rngs),
     ])
-    self.scratch = Scratch(oc, features, feature_only=feature_only, output_dim=output_dim, dtype=dtype, rngs=rngs)
+    self.scratch = Scratch(oc, features, feature_only=feature_only, output_dim=output_dim, policy=policy, rngs=rngs)
 
   def _add_pos_embed(self, x: jax.Array, image_hw: tuple[int, int]) -> jax.Array:
     if not self.pos_embed:
       return x
     _, h, w, c = x.shape
-    return x + jnp.asarray(uv_pos_embed(h, w, c, image_hw[1] / image_hw[0]), x.dtype)
+    return self.policy.to_float(x) + jnp.asarray(uv_pos_embed(h, w, c, image_hw[1] / image_hw[0]))
 
   def _select(self, tokens, i: int) -> jax.Array:
     layer = self.intermediate_layer_idx[i]
@@ -213,7 +226,7 @@ class DPTHead(nnx.Module):
     for i in range(4):
       x = self._select(tokens, i)[:, :, patch_start_idx:]
       b, s = x.shape[:2]
-      x = self.norm(x.astype(self.dtype).reshape(b * s, hp, wp, x.shape[-1]))
+      x = self.norm(x.reshape(b * s, hp, wp, x.shape[-1]))
       x = self._add_pos_embed(self.projects[i](x), image_hw)
       levels.append(self.resize_layers[i](x))
     sc = self.scratch

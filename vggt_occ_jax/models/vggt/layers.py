@@ -3,7 +3,9 @@
 Block (pre-norm): x = x + ls1(attn(norm1(x))); x = x + ls2(mlp(norm2(x))). Attention: qkv Linear with output
 features ordered [q|k|v] x head x hd, optional per-head LayerNorm on q and k (one [hd] affine shared by the
 heads), optional 2D RoPE after it, `attention.attention` on [B, N, heads, hd], proj Linear. MLP: fc1, exact
-GELU, fc2. Params are float32; `dtype` is the compute dtype (Linear layers accumulate in float32).
+GELU, fc2. Dtypes follow a `precision.Policy` (torch autocast's): the Linear layers and the attention matmuls
+take compute-dtype operands; the residual stream, LayerNorm, LayerScale, RoPE and GELU run in the policy's
+float dtype, so a block maps float tokens to float tokens.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from vggt_occ_jax.models import linear as linear_lib
+from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.models.vggt import attention as attention_lib
 from vggt_occ_jax.models.vggt import rope as rope_lib
 
@@ -25,43 +28,46 @@ DINO_LINEAR_INIT = nnx.initializers.truncated_normal(stddev=0.02)
 
 
 class LayerScale(nnx.Module):
-  """x * gamma, gamma [dim]."""
+  """x * gamma, gamma [dim], in the policy's float dtype."""
 
-  def __init__(self, dim: int, init_values: float):
-    self.gamma = nnx.Param(jnp.full((dim,), init_values, jnp.float32))
+  def __init__(self, dim: int, init_values: float, *, policy: Policy):
+    self.policy = policy
+    self.gamma = nnx.Param(jnp.full((dim,), init_values, policy.param_dtype))
 
   def __call__(self, x: jax.Array) -> jax.Array:
-    return x * self.gamma[...].astype(x.dtype)
+    return self.policy.to_float(x) * self.policy.to_float(self.gamma[...])
 
 
 class Mlp(nnx.Module):
-  """fc1 -> exact (erf) GELU -> fc2."""
+  """fc1 -> exact (erf) GELU in the float dtype -> fc2; the result in the compute dtype."""
 
-  def __init__(self, dim: int, hidden: int, *, bias: bool, kernel_init, dtype, rngs: nnx.Rngs):
-    kw = dict(use_bias=bias, kernel_init=kernel_init, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+  def __init__(self, dim: int, hidden: int, *, bias: bool, kernel_init, policy: Policy, rngs: nnx.Rngs):
+    self.policy = policy
+    kw = dict(use_bias=bias, kernel_init=kernel_init, policy=policy, rngs=rngs)
     self.fc1 = linear_lib.Linear(dim, hidden, **kw)
     self.fc2 = linear_lib.Linear(hidden, dim, **kw)
 
   def __call__(self, x: jax.Array) -> jax.Array:
-    return self.fc2(jax.nn.gelu(self.fc1(x), approximate=False))
+    h = jax.nn.gelu(self.policy.to_float(self.fc1(x)), approximate=False)
+    return self.fc2(self.policy.cast(h))
 
 
 class Attention(nnx.Module):
   """Multi-head self-attention on [B, N, C] with optional qk LayerNorm (eps 1e-5) and 2D RoPE."""
 
   def __init__(self, dim: int, num_heads: int, *, qkv_bias: bool, proj_bias: bool, qk_norm: bool, kernel_init,
-               dtype, rngs: nnx.Rngs):
-    self.num_heads = num_heads
+               policy: Policy, rngs: nnx.Rngs):
+    self.num_heads, self.policy = num_heads, policy
     head_dim = dim // num_heads
-    kw = dict(kernel_init=kernel_init, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+    kw = dict(kernel_init=kernel_init, policy=policy, rngs=rngs)
     self.qkv = linear_lib.Linear(dim, 3 * dim, use_bias=qkv_bias, **kw)
-    norm = lambda: nnx.LayerNorm(head_dim, epsilon=1e-5, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+    norm = lambda: policy.layer_norm(head_dim, epsilon=1e-5, rngs=rngs)
     self.q_norm = norm() if qk_norm else None
     self.k_norm = norm() if qk_norm else None
     self.proj = linear_lib.Linear(dim, dim, use_bias=proj_bias, **kw)
 
   def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
-    """x [B, N, C]; rope = (cos, sin) tables [N, hd] or None."""
+    """x [B, N, C]; rope = (cos, sin) tables [N, hd] or None -> [B, N, C] in the compute dtype."""
     b, n, c = x.shape
     qkv = self.qkv(x).reshape(b, n, 3, self.num_heads, c // self.num_heads)
     q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
@@ -69,7 +75,7 @@ class Attention(nnx.Module):
       q, k = self.q_norm(q), self.k_norm(k)
     if rope is not None:
       q, k = rope_lib.apply_rope(q, *rope), rope_lib.apply_rope(k, *rope)
-    out = attention_lib.attention(q, k, v)
+    out = attention_lib.attention(self.policy.cast(q), self.policy.cast(k), v)
     return self.proj(out.reshape(b, n, c))
 
 
@@ -78,17 +84,20 @@ class Block(nnx.Module):
 
   def __init__(self, dim: int, num_heads: int, *, mlp_ratio: float, qkv_bias: bool, proj_bias: bool,
                ffn_bias: bool, qk_norm: bool, init_values: float, norm_eps: float, kernel_init,
-               dtype=jnp.float32, rngs: nnx.Rngs):
-    norm = lambda: nnx.LayerNorm(dim, epsilon=norm_eps, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+               policy: Policy, rngs: nnx.Rngs):
+    self.policy = policy
+    norm = lambda: policy.layer_norm(dim, epsilon=norm_eps, rngs=rngs)
     self.norm1 = norm()
     self.attn = Attention(dim, num_heads, qkv_bias=qkv_bias, proj_bias=proj_bias, qk_norm=qk_norm,
-                          kernel_init=kernel_init, dtype=dtype, rngs=rngs)
-    self.ls1 = LayerScale(dim, init_values)
+                          kernel_init=kernel_init, policy=policy, rngs=rngs)
+    self.ls1 = LayerScale(dim, init_values, policy=policy)
     self.norm2 = norm()
-    self.mlp = Mlp(dim, int(dim * mlp_ratio), bias=ffn_bias, kernel_init=kernel_init, dtype=dtype, rngs=rngs)
-    self.ls2 = LayerScale(dim, init_values)
+    self.mlp = Mlp(dim, int(dim * mlp_ratio), bias=ffn_bias, kernel_init=kernel_init, policy=policy, rngs=rngs)
+    self.ls2 = LayerScale(dim, init_values, policy=policy)
 
   def __call__(self, x: jax.Array, rope: tuple[jax.Array, jax.Array] | None = None) -> jax.Array:
+    """x [B, N, C] -> [B, N, C] in the policy's float dtype (the residual stream)."""
+    x = self.policy.to_float(x)
     x = x + self.ls1(self.attn(self.norm1(x), rope))
     return x + self.ls2(self.mlp(self.norm2(x)))
 

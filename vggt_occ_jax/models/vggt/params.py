@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.models.vggt import dpt, dpt_keys, keymap, torch_io
 from vggt_occ_jax.models.vggt.aggregator import Aggregator
 from vggt_occ_jax.models.vggt.config import AggregatorConfig
@@ -86,8 +87,9 @@ def _resolve_config(config, shapes_fn) -> AggregatorConfig:
   return AggregatorConfig.from_json(config)
 
 
-def build_head(name: str, cfg: AggregatorConfig, *, dtype=jnp.float32, rngs: nnx.Rngs, kwargs=None) -> nnx.Module:
-  return dpt.DPTHead(2 * cfg.embed_dim, **(HEADS[name] if kwargs is None else kwargs), dtype=dtype, rngs=rngs)
+def build_head(name: str, cfg: AggregatorConfig, *, policy: Policy = Policy(), rngs: nnx.Rngs,
+               kwargs=None) -> nnx.Module:
+  return dpt.DPTHead(2 * cfg.embed_dim, **(HEADS[name] if kwargs is None else kwargs), policy=policy, rngs=rngs)
 
 
 def component(name: str, cfg: AggregatorConfig, head_kwargs: Mapping[str, Mapping] | None = None):
@@ -229,18 +231,18 @@ def load_weights(module: nnx.Module, checkpoint, prefix: str, *, strict: bool = 
   return load(module, checkpoint, prefix, strict=strict)
 
 
-def load_aggregator(checkpoint, config=None, *, dtype=jnp.float32, remat: bool = False) -> Aggregator:
+def load_aggregator(checkpoint, config=None, *, policy: Policy = Policy(), remat: bool = False) -> Aggregator:
   """A ready Aggregator from a converted DIR, a .safetensors or a .pt (config: AggregatorConfig, json path,
   or None = the DIR's config.json / inferred from tensor shapes)."""
   if is_converted(checkpoint) and config is None:
     config = AggregatorConfig.from_dict(json.loads((pathlib.Path(checkpoint) / CONFIG_FILE).read_text())[AGGREGATOR])
   config = _resolve_config(config, lambda: torch_io.read_shapes(checkpoint))
   # Abstract construction (no random init): the strict load fills every param.
-  model = nnx.eval_shape(lambda: Aggregator(config, dtype=dtype, remat=remat, rngs=nnx.Rngs(0)))
+  model = nnx.eval_shape(lambda: Aggregator(config, policy=policy, remat=remat, rngs=nnx.Rngs(0)))
   return load_weights(model, checkpoint, AGGREGATOR + '.')
 
 
-def load_dino_encoder(checkpoint, config=None, *, prefix: str = '', dtype=jnp.float32,
+def load_dino_encoder(checkpoint, config=None, *, prefix: str = '', policy: Policy = Policy(),
                       remat: bool = False) -> DinoEncoder:
   """A per-view DinoEncoder from a torch file: a standalone DINOv2 state_dict (prefix "") or a VGGT checkpoint
   (prefix "aggregator.patch_embed."); config: AggregatorConfig, json path, or None = from tensor shapes."""
@@ -248,7 +250,7 @@ def load_dino_encoder(checkpoint, config=None, *, prefix: str = '', dtype=jnp.fl
     config = AggregatorConfig.from_dino_shapes(torch_io.read_shapes(checkpoint), prefix)
   elif not isinstance(config, AggregatorConfig):
     config = AggregatorConfig.from_json(config)
-  model = nnx.eval_shape(lambda: DinoEncoder(config, dtype=dtype, remat=remat, rngs=nnx.Rngs(0)))
+  model = nnx.eval_shape(lambda: DinoEncoder(config, policy=policy, remat=remat, rngs=nnx.Rngs(0)))
   return load_from_torch(model, checkpoint, prefix)
 
 

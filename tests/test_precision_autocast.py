@@ -1,0 +1,74 @@
+"""bf16 as accurate as torch autocast: per layer, on every aggregator fixture with an autocast file.
+
+`outputs_autocast_bf16.npz` holds the official aggregator's outputs under torch.autocast('cpu', bfloat16) for
+the fixture's weights and inputs. Our bf16 policy's max abs error against the fp32 reference (outputs.npz)
+must stay within 1.1x autocast's error against the same reference, layer by layer.
+"""
+
+import re
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from conftest import find, fixture_params
+from flax import nnx
+
+from vggt_occ_jax.models import linear
+from vggt_occ_jax.models.precision import Policy
+from vggt_occ_jax.models.vggt import layers
+from vggt_occ_jax.models.vggt.params import load_aggregator
+
+# autocast's own error varies by a few % with the rounding order of equally exact kernels; 1.1x is the bar.
+RATIO = 1.1
+
+
+@pytest.mark.parametrize('path', fixture_params(find('vggt/*/outputs_autocast_bf16.npz'),
+                                                ids=lambda p: p.parent.name))
+def test_bf16_error_within_autocast_error(path):
+  d = path.parent
+  model = load_aggregator(d / 'weights.safetensors', d / 'config.json', policy=Policy.named('bfloat16'))
+  images = jnp.asarray(np.load(d / 'inputs.npz')['images'].transpose(0, 1, 3, 4, 2))
+  outs, _ = nnx.jit(lambda m, x: m(x))(model, images)
+  ref, autocast = np.load(d / 'outputs.npz'), np.load(path)
+  names = sorted(k for k in ref.files if k.startswith('layer_'))
+  assert len(outs) == len(names)
+  report = {}
+  for name, out in zip(names, outs):
+    assert out.dtype == jnp.float32  # the residual stream, as autocast's outputs
+    ours = float(np.abs(np.asarray(out) - ref[name]).max())
+    theirs = float(np.abs(autocast[name] - ref[name]).max())
+    report[name] = (ours, theirs)
+  bad = {k: v for k, v in report.items() if v[0] > RATIO * v[1]}
+  assert not bad, f'max abs error (ours, autocast) per layer over {RATIO}x: {bad}; all: {report}'
+
+
+def test_policy_dtypes():
+  bf16, f32, f64 = Policy.named('bfloat16'), Policy.named('float32'), Policy.named('float64')
+  assert (bf16.compute_dtype, bf16.param_dtype, bf16.float_dtype) == (jnp.bfloat16, jnp.float32, jnp.float32)
+  assert (f32.compute_dtype, f32.float_dtype) == (jnp.float32, jnp.float32)
+  assert (f64.compute_dtype, f64.param_dtype, f64.float_dtype) == (jnp.float64, jnp.float64, jnp.float64)
+  with pytest.raises(ValueError, match='float16'):
+    Policy.named('float16')
+  with pytest.raises(TypeError, match='Policy'):
+    linear.Linear(4, 4, policy=jnp.bfloat16, rngs=nnx.Rngs(0))
+
+
+def test_bf16_block_keeps_autocast_float32_ops():
+  """In a bf16 Block, every dot is bf16 x bf16 -> f32; LayerNorm, LayerScale, GELU and the residual are f32."""
+  policy = Policy.named('bfloat16')
+  block = layers.Block(32, 2, mlp_ratio=2.0, qkv_bias=True, proj_bias=True, ffn_bias=True, qk_norm=True,
+                       init_values=0.5, norm_eps=1e-5, kernel_init=layers.TORCH_LINEAR_INIT, policy=policy,
+                       rngs=nnx.Rngs(0))
+  x = jax.random.normal(jax.random.key(0), (1, 16, 32), jnp.float32)
+  graphdef, params = nnx.split(block)
+  f = jax.jit(lambda p, x: nnx.merge(graphdef, p)(x))
+  assert f(params, x).dtype == jnp.float32
+  hlo = f.lower(params, x).as_text()
+  dots = re.findall(r'stablehlo.dot_general .*: \((tensor<[^>]*>), (tensor<[^>]*>)\) -> (tensor<[^>]*>)', hlo)
+  assert len(dots) == 6, dots  # qkv, q k^T, p v, proj, fc1, fc2
+  assert all(a.endswith('xbf16>') and b.endswith('xbf16>') and out.endswith('xf32>') for a, b, out in dots), dots
+  erfs = re.findall(r'chlo.erfc? .*: (tensor<[^>]*>) ->', hlo)  # exact GELU (x/2 erfc(-x/sqrt 2))
+  assert erfs and all(t.endswith('xf32>') for t in erfs), erfs
+  rsqrts = re.findall(r'stablehlo.rsqrt .*: (tensor<[^>]*>)', hlo)  # the 4 LayerNorms (norm1, norm2, q, k)
+  assert len(rsqrts) == 4 and all(t.endswith('xf32>') for t in rsqrts), rsqrts
