@@ -71,12 +71,14 @@ def main(argv):
     return
   rows = {f'VGGT-Occ (EMA, step {int(result["run"].state.step)})': val}
   if cfg.data.kind == 'synthetic':
-    rows['per-voxel class prior'] = prior.prior_metrics(cfg.data, 'val', progress=_PROGRESS.value)
+    rows['per-voxel class prior'] = prior.prior_metrics(cfg.data, 'val', mask=cfg.train.loss_mask,
+                                                        progress=_PROGRESS.value)
   print(f'\nval ({val["num_samples"]} samples, T={val["num_frames"]}):\n{results_table(rows, cfg.data.label_space)}')
   if len(rows) == 2:
     base = rows['per-voxel class prior']
-    print(f'model - prior: IoU {100 * (val["iou"] - base["iou"]):+.2f}  mIoU {100 * (val["miou"] - base["miou"]):+.2f}'
-          ' points')
+    masked = ' (camera mask)' if cfg.data.label_space.name == 'occ3d' else ''
+    print(f'model - prior{masked}: IoU {100 * (val["iou"] - base["iou"]):+.2f}  '
+          f'mIoU {100 * (val["miou"] - base["miou"]):+.2f} points')
   summary = {name: dict(iou=r['iou'], miou=r['miou'], per_class=[float(v) for v in r['per_class']])
              for name, r in rows.items()}
   with open(os.path.join(cfg.workdir, 'final_metrics.json'), 'w', encoding='utf-8') as f:

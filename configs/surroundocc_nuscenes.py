@@ -134,6 +134,8 @@ def get_config() -> ml_collections.ConfigDict:
   # for one Lovasz per device, as SurroundOcc's DDP runs do: the finest-scale Lovasz inputs are then sorted on
   # their own device instead of all-gathered.
   train.lovasz_groups = 1
+  # Occ3D only: 'camera' | 'lidar' computes every loss term on the voxels that mask marks visible (None: all).
+  train.loss_mask = config_dict.placeholder(str)
 
   config.mesh = ml_collections.ConfigDict()
   config.mesh.data = -1  # -1: every device not used by the other axis

@@ -202,6 +202,9 @@ class ModelConfig:
     _choice('config.model.dtype', self.dtype, ('float32', 'bfloat16'))
 
 
+LOSS_MASKS = (None, 'camera', 'lidar')
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainConfig:
   """Optimizer, schedule, EMA, loss weights, logging / evaluation / checkpoint cadence (train/)."""
@@ -224,6 +227,10 @@ class TrainConfig:
   scale_weights: tuple[float, ...]
   label_smoothing: float
   lovasz_groups: int  # one Lovasz per group of samples (= data shards: one per device, as DDP)
+  loss_mask: str | None  # 'camera' | 'lidar': every loss term on Occ3D's visible voxels only; None: all voxels
+
+  def __post_init__(self):
+    _choice('config.train.loss_mask', self.loss_mask, LOSS_MASKS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -244,6 +251,9 @@ class Config:
   mesh: MeshConfig
 
   def __post_init__(self):
+    if self.train.loss_mask is not None and self.data.label_space.name != 'occ3d':
+      raise ConfigError(f'config.train.loss_mask={self.train.loss_mask!r} needs the visibility masks of Occ3D '
+                        f'labels, but config.data.label_space.name={self.data.label_space.name!r}')
     if self.model.num_classes != self.data.label_space.num_classes:
       raise ConfigError(f'config.model.num_classes={self.model.num_classes} but config.data.label_space has '
                         f'{self.data.label_space.num_classes} labels')

@@ -170,26 +170,39 @@ def lovasz_softmax(logits, labels, *, classes='present', ignore=IGNORE, from_pro
   return _safe_div(jnp.where(present, loss_c, 0.0).sum(), count, count > 0)
 
 
-def multiscale_labels(occ, ratio: int, *, free: int = 0):
+def multiscale_labels(occ, ratio: int, *, free: int = 0, mask=None, ignore: int = IGNORE):
   """SurroundOcc ``multiscale_supervision`` from dense labels: [B,X,Y,Z] -> [B,X/r,Y/r,Z/r] (same dtype).
 
   The coarse label is the label of the non-free child (any label but ``free``, ignore included) with the
   largest fine linear index x*Y*Z + y*Z + z (the reference's last-written row); a coarse voxel with only free
   children is ``free``. Within a block that index order is the C order of the (dx, dy, dz) offsets, so it is a
   reshape + argmax.
+
+  mask: [B,X,Y,Z] visibility (nonzero = visible) or None. With a mask, the same rule runs over the visible
+  children only: a coarse voxel is visible when at least one child is, and then takes the label of its visible
+  non-free child with the largest index (free if every visible child is free); a coarse voxel with no visible
+  child is ``ignore``. At ratio 1 the invisible voxels are ``ignore``. So a coarse label only ever states what
+  some visible fine voxel says, and every visible fine voxel is under a visible coarse one.
   """
-  if ratio == 1:
-    return occ
   b, x, y, z = occ.shape
   r = ratio
+  visible = None if mask is None else mask.astype(bool)
+  if r == 1:
+    return occ if visible is None else jnp.where(visible, occ, jnp.asarray(ignore, occ.dtype))
   if x % r or y % r or z % r:
     raise ValueError(f'grid {occ.shape[1:]} not divisible by ratio {r}')
-  blocks = occ.reshape(b, x // r, r, y // r, r, z // r, r).transpose(0, 1, 3, 5, 2, 4, 6)
-  blocks = blocks.reshape(b, x // r, y // r, z // r, r ** 3)
-  rank = jnp.where(blocks != free, jnp.arange(1, r ** 3 + 1, dtype=jnp.int32), 0)
+  to_blocks = lambda a: a.reshape(b, x // r, r, y // r, r, z // r, r).transpose(0, 1, 3, 5, 2, 4, 6).reshape(
+      b, x // r, y // r, z // r, r ** 3)
+  blocks = to_blocks(occ)
+  candidate = blocks != free
+  if visible is not None:
+    visible = to_blocks(visible)
+    candidate &= visible
+  rank = jnp.where(candidate, jnp.arange(1, r ** 3 + 1, dtype=jnp.int32), 0)
   idx = jnp.argmax(rank, axis=-1)
   lab = jnp.take_along_axis(blocks, idx[..., None], -1)[..., 0]
-  return jnp.where(rank.max(-1) > 0, lab, jnp.full_like(lab, free))
+  lab = jnp.where(rank.max(-1) > 0, lab, jnp.full_like(lab, free))
+  return lab if visible is None else jnp.where(visible.any(-1), lab, jnp.full_like(lab, ignore))
 
 
 TERMS = ('ce', 'sem_scal', 'geo_scal', 'lovasz')
@@ -210,7 +223,7 @@ def scale_loss(logits, labels, *, terms: Sequence[str] = TERMS, label_smoothing=
 
 def occupancy_loss(logits_list, occ, *, scale_weights=(0.5, 0.75, 1.0), label_smoothing=0.1,
                    class_weights=None, terms: Sequence[str] = TERMS, lovasz_groups: int = 1, free: int = 0,
-                   ignore: int = IGNORE):
+                   ignore: int = IGNORE, mask=None):
   """The paper's deep-supervised loss: sum_s w_s * (CE_ls + sem_scal + geo_scal + Lovasz) at scale s.
 
   logits_list: per scale [B,X_s,Y_s,Z_s,C], coarse to fine; occ: finest labels [B,X,Y,Z] (``free`` empty,
@@ -218,6 +231,8 @@ def occupancy_loss(logits_list, occ, *, scale_weights=(0.5, 0.75, 1.0), label_sm
   ``terms=('ce', 'sem_scal', 'geo_scal')``, ``label_smoothing=0`` and weights 0.5**(L-1-s) this is SurroundOcc's
   OccHead.loss.
   lovasz_groups: see ``lovasz_softmax(groups=...)`` (1: one Lovasz over the whole batch).
+  mask: [B,X,Y,Z] visibility (e.g. Occ3D's camera mask) or None; every term at every scale then counts only
+  the visible voxels of that scale (``multiscale_labels(..., mask=mask)``: invisible voxels become ``ignore``).
   Returns (total, dict): ``<term>`` = weighted sum over scales, ``scale<s>`` = weighted total of scale s.
   """
   if len(logits_list) != len(scale_weights):
@@ -225,7 +240,7 @@ def occupancy_loss(logits_list, occ, *, scale_weights=(0.5, 0.75, 1.0), label_sm
   out = {t: jnp.zeros((), jnp.float32) for t in terms}
   total = jnp.zeros((), jnp.float32)
   for s, (logits, w) in enumerate(zip(logits_list, scale_weights)):
-    labels = multiscale_labels(occ, occ.shape[1] // logits.shape[1], free=free)
+    labels = multiscale_labels(occ, occ.shape[1] // logits.shape[1], free=free, mask=mask, ignore=ignore)
     parts = scale_loss(logits, labels, terms=terms, label_smoothing=label_smoothing,
                        class_weights=class_weights, lovasz_groups=lovasz_groups, free=free, ignore=ignore)
     scale_total = w * sum(parts.values())

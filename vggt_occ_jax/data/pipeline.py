@@ -5,7 +5,8 @@
   batch = next(it)                       # grain.checkpoint.CheckpointSave(it) / CheckpointRestore(it) for orbax
 
 Batch (numpy): images uint8 [B,S,H,W,3], intrinsics float32 [B,S,3,3], lidar2cam float32 [B,S,4,4],
-occ uint8 [B,X,Y,Z] (when data.with_labels, default on), index int32 [B]; B = data.batch_size // process_count.
+occ uint8 [B,X,Y,Z] (when data.with_labels, default on; Occ3D adds mask_camera / mask_lidar uint8 [B,X,Y,Z]),
+index int32 [B]; B = data.batch_size // process_count.
 
 Reproducibility: grain's IndexSampler draws a new permutation per epoch from `seed`, and gives record number n
 of this run (epoch * len + position) the rng Philox(seed + n); the augmentation draws only from that rng, so the
@@ -19,7 +20,7 @@ import os
 import grain
 from absl import flags
 
-from vggt_occ_jax.data import augment, surroundocc
+from vggt_occ_jax.data import augment, occ3d, surroundocc
 
 
 def info_path(data_cfg, split) -> str:
@@ -32,7 +33,9 @@ def info_path(data_cfg, split) -> str:
 
 
 def make_source(data_cfg, split) -> surroundocc.SurroundOccSource:
-  return surroundocc.SurroundOccSource(
+  """The reader of `split` in the layout of data.label_space.name: SurroundOcc's or Occ3D's (`occ3d.Occ3DSource`)."""
+  cls = occ3d.Occ3DSource if data_cfg.label_space.name == 'occ3d' else surroundocc.SurroundOccSource
+  return cls(
     data_cfg.root, info_path(data_cfg, split), data_cfg.image_size, data_cfg.grid_size, data_cfg.label_space,
     num_frames=data_cfg.num_frames, with_labels=data_cfg.with_labels, occ_root=data_cfg.occ_root,
     skip_bad=data_cfg.skip_bad_samples)

@@ -4,7 +4,7 @@ Follows SurroundOcc@419bf5b (tools/data_converter/nuscenes_converter.py, dataset
 A sample is a dict of numpy arrays:
   images     uint8   [S,H,W,3]  RGB at the model input size (H, W); S = T*6, current time's six cameras first
   intrinsics float32 [S,3,3]    K for (H, W)
-  lidar2cam  float32 [S,4,4]    current LiDAR frame -> camera (column vectors)
+  lidar2cam  float32 [S,4,4]    the labels' frame (here the current LiDAR frame) -> camera (column vectors)
   occ        uint8   [X,Y,Z]    0 free, 1..16 classes, label_space.ignore (noise); only with labels on
   index      int32   []         index of the sample in the (timestamp-sorted) info list
 Every defect of the input raises `SampleError` naming the sample and the file; with `skip_bad=True` the
@@ -207,6 +207,10 @@ class SurroundOccSource:
     def fail(path, reason):
       raise SampleError(index, token, path, reason)
 
+    try:
+      occ2lidar = self.occ2lidar(info)
+    except (KeyError, ValueError, np.linalg.LinAlgError) as e:
+      fail(self.info_path, f'bad lidar2ego: {e!r}')
     images, ks, l2cs = [], [], []
     for t, fi in enumerate(self.frame_indices(index)):
       cams = self.infos[fi].get('cams', {})
@@ -218,6 +222,8 @@ class SurroundOccSource:
         try:
           k = np.asarray(cam['cam_intrinsic'], np.float64)
           l2c = lidar2cam_current(cam) if t == 0 else lidar2cam_across(info, cam)
+          if occ2lidar is not None:
+            l2c = l2c @ occ2lidar
           if k.shape != (3, 3):
             raise ValueError(f'cam_intrinsic has shape {k.shape}')
         except (KeyError, ValueError, np.linalg.LinAlgError) as e:
@@ -236,15 +242,21 @@ class SurroundOccSource:
     sample = dict(images=np.stack(images), intrinsics=np.stack(ks).astype(np.float32),
                   lidar2cam=np.stack(l2cs).astype(np.float32), index=np.int32(index))
     if self.with_labels:
-      sample['occ'] = self.read_labels(index, info, fail)
+      sample.update(self.read_labels(index, info, fail))
     return sample
+
+  def occ2lidar(self, info) -> np.ndarray | None:
+    """[4,4] from the labels' frame to the current LiDAR frame; None: the labels are in the LiDAR frame."""
+    del info
+    return None
 
   def occ_path(self, info) -> str:
     if self.occ_root:
       return os.path.join(self.occ_root, os.path.basename(info['lidar_path']) + '.npy')
     return resolve(self.root, info['occ_path'])
 
-  def read_labels(self, index, info, fail) -> np.ndarray:
+  def read_labels(self, index, info, fail) -> dict:
+    """dict(occ=uint8 [X,Y,Z]) of the sample's sparse .npy; `fail(path, reason)` raises the SampleError."""
     path = self.occ_path(info)
     if not os.path.isfile(path):
       fail(path, 'missing occupancy file')
@@ -253,6 +265,6 @@ class SurroundOccSource:
     except (ValueError, OSError, EOFError) as e:
       fail(path, f'cannot read .npy: {e}')
     try:
-      return sparse_to_dense(sparse, self.grid_size, self.label_space.num_classes, self.label_space.ignore)
+      return dict(occ=sparse_to_dense(sparse, self.grid_size, self.label_space.num_classes, self.label_space.ignore))
     except ValueError as e:
       fail(path, str(e))

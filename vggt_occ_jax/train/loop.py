@@ -158,6 +158,7 @@ def train(cfg: Config, task: Task, *, resume: bool = False, progress: bool = Tru
 
   Returns dict(run, val (last validation metrics or None), steps_per_s)."""
   tcfg = cfg.train
+  keys = (*task.keys, *([step_lib.mask_key(tcfg)] if tcfg.loss_mask else []))  # the loss mask's batch entry too
   data = task.train_data(cfg)  # first: a bad data path fails before the model is built
   run = setup(cfg, task, mesh=mesh)
   ckpt = ckpt_lib.Checkpointer(cfg.workdir, keep=tcfg.keep)
@@ -193,7 +194,7 @@ def train(cfg: Config, task: Task, *, resume: bool = False, progress: bool = Tru
     pending = None  # the last step's metrics, handled one step late so that dispatch never waits on them
     for step in range(start + 1, tcfg.steps + 1):
       batch = next(data)
-      batch = mesh_lib.shard_batch({k: batch[k] for k in task.keys}, run.batch_sharding)
+      batch = mesh_lib.shard_batch({k: batch[k] for k in keys}, run.batch_sharding)
       run.state, metrics = run.train_step(run.state, run.frozen, batch)
       if pending is not None:
         handle(*pending)

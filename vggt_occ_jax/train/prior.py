@@ -64,31 +64,36 @@ def split_labels(data_cfg: DataConfig, split: str, *, progress: bool = True, des
     yield {k: np.asarray(batch[k]) for k in keys}
 
 
-def _cache_path(data_cfg: DataConfig) -> str:
+def _cache_path(data_cfg: DataConfig, mask: str | None) -> str:
   """The prior's cache file inside the data root, keyed by everything that changes the train labels (the
   train info file's size and mtime included, so a regenerated dataset gets a new prior)."""
   from vggt_occ_jax.data import pipeline  # local: see split_labels
   info = pipeline.info_path(data_cfg, 'train')
   stat = os.stat(info) if os.path.exists(info) else None
   key = json.dumps(dict(info=info, stat=stat and [stat.st_size, stat.st_mtime_ns], grid=list(data_cfg.grid_size),
-                        pc_range=[float(v) for v in data_cfg.pc_range], labels=to_dict(data_cfg.label_space),
+                        pc_range=[float(v) for v in data_cfg.pc_range], labels=to_dict(data_cfg.label_space), mask=mask,
                         synthetic=to_dict(data_cfg.synthetic) if data_cfg.kind == 'synthetic' else None),
                    sort_keys=True, default=str)
   digest = hashlib.sha1(key.encode()).hexdigest()[:12]
   return os.path.join(data_cfg.root, f'class_prior_{digest}.npz')
 
 
-def class_prior(data_cfg: DataConfig, *, progress: bool = True) -> np.ndarray:
-  """The per-voxel prior [X,Y,Z] uint8 of the train split, computed once and cached in data_cfg.root."""
-  path = _cache_path(data_cfg)
+def class_prior(data_cfg: DataConfig, *, mask: str | None = None, progress: bool = True) -> np.ndarray:
+  """The per-voxel prior [X,Y,Z] uint8 of the train split, computed once and cached in data_cfg.root.
+
+  mask: 'camera' | 'lidar' counts only the voxels Occ3D's mask_<mask> marks visible (the voxels a model
+  trained with that `train.loss_mask` learns from); None: every labelled voxel.
+  """
+  path = _cache_path(data_cfg, mask)
   if os.path.exists(path):
     with np.load(path) as f:
       return f['prior']
   space = data_cfg.label_space
-  labels = (b['occ'] for b in split_labels(data_cfg, 'train', progress=progress, desc='prior[train]'))
+  labels = (b['occ'] if mask is None else np.where(b[f'mask_{mask}'] != 0, b['occ'], space.ignore)
+            for b in split_labels(data_cfg, 'train', progress=progress, desc='prior[train]'))
   counts = label_counts(labels, space.num_classes, space.ignore, grid_size=tuple(data_cfg.grid_size))
   prior = prior_from_counts(counts, space.free)
-  path = _cache_path(data_cfg)  # again: reading the split may have generated the (synthetic) dataset
+  path = _cache_path(data_cfg, mask)  # again: reading the split may have generated the (synthetic) dataset
   os.makedirs(data_cfg.root, exist_ok=True)
   tmp = path + '.tmp.npz'
   np.savez_compressed(tmp, prior=prior, counts=counts.astype(np.int32))
@@ -96,10 +101,11 @@ def class_prior(data_cfg: DataConfig, *, progress: bool = True) -> np.ndarray:
   return prior
 
 
-def prior_metrics(data_cfg: DataConfig, split: str = 'val', *, progress: bool = True) -> dict:
-  """Metrics (`evaluate.metrics_from_counts` dict) of the train-split prior evaluated on `split`."""
+def prior_metrics(data_cfg: DataConfig, split: str = 'val', *, mask: str | None = None,
+                  progress: bool = True) -> dict:
+  """Metrics (`evaluate.metrics_from_counts` dict) of the train-split prior (`class_prior(mask=...)`) on `split`."""
   space = data_cfg.label_space
-  prior = class_prior(data_cfg, progress=progress)
+  prior = class_prior(data_cfg, mask=mask, progress=progress)
   step = jax.jit(lambda pred, labels: eval_lib.batch_counts(pred, labels, space))
   counts = np.zeros(eval_lib.count_shape(space), np.int64)
   for labels in split_labels(data_cfg, split, progress=progress, desc=f'prior[{split}]'):

@@ -22,12 +22,19 @@ from vggt_occ_jax.train.optimizer import global_norm, lr_schedule
 Objective = Callable[[nnx.Module, dict[str, jax.Array], jax.Array], tuple[jax.Array, dict[str, jax.Array]]]
 
 
+def mask_key(train_cfg: TrainConfig) -> str | None:
+  """The batch entry of the loss mask (mask_camera / mask_lidar), None without one."""
+  return f'mask_{train_cfg.loss_mask}' if train_cfg.loss_mask else None
+
+
 def occupancy_objective(train_cfg: TrainConfig, label_space: LabelSpaceConfig) -> Objective:
   """VGGTOcc forward on uint8 images [B,S,H,W,3] (/255 here) + the multi-scale occupancy loss in `label_space`
   (its free and ignore labels).
 
   ``train.lovasz_groups`` > 1 averages one Lovasz loss per group of consecutive samples (as DDP's per-GPU loss),
-  so on a batch-sharded mesh with one group per data shard the sort stays on its device.
+  so on a batch-sharded mesh with one group per data shard the sort stays on its device. ``train.loss_mask``
+  ('camera' | 'lidar') restricts every term at every scale to the voxels that batch['mask_<loss_mask>'] marks
+  visible (`losses.multiscale_labels` says how the coarse scales' masks follow).
   """
   from vggt_occ_jax import losses
 
@@ -36,9 +43,10 @@ def occupancy_objective(train_cfg: TrainConfig, label_space: LabelSpaceConfig) -
     images = batch['images'].astype(jnp.float32) / 255.0
     out = model(images, batch['intrinsics'], batch['lidar2cam'])
     logits = [x.astype(jnp.float32) for x in out['logits']]
+    mask = batch[mask_key(train_cfg)] if train_cfg.loss_mask else None
     return losses.occupancy_loss(
         logits, batch['occ'], scale_weights=train_cfg.scale_weights, label_smoothing=train_cfg.label_smoothing,
-        lovasz_groups=train_cfg.lovasz_groups, free=label_space.free, ignore=label_space.ignore)
+        lovasz_groups=train_cfg.lovasz_groups, free=label_space.free, ignore=label_space.ignore, mask=mask)
 
   return objective
 

@@ -1,5 +1,10 @@
-"""The synthetic dataset on disk: scenes rendered through the nuScenes rig and written in the SurroundOcc-nuScenes
-layout (JPEGs, sparse label .npy, info .pkl), so the real loader reads them unchanged."""
+"""The synthetic dataset on disk: scenes rendered through the nuScenes rig and written in the layout of
+data.label_space.name, so the real loader reads them unchanged:
+- 'surroundocc': JPEGs, sparse label .npy in the LiDAR frame, info .pkl (SurroundOcc-nuScenes);
+- 'occ3d': JPEGs, `gts/<scene>/<token>/labels.npz` in the ego frame over data.pc_range (semantics: 0..16 -> the
+  same labels with free 17; mask_camera and mask_lidar by ray marching the labels from the six cameras and from
+  the LiDAR, `visibility.py`), info .pkl with `occ_gt_path` (the Occ3D challenge's).
+"""
 
 import logging
 import multiprocessing
@@ -11,9 +16,13 @@ import numpy as np
 import tqdm
 
 from vggt_occ_jax.data import rig, surroundocc
+from vggt_occ_jax.data.synthetic import visibility
 from vggt_occ_jax.data.synthetic.render import render
 from vggt_occ_jax.data.synthetic.scene import make_scene
 from vggt_occ_jax.data.synthetic.voxelize import voxelize
+
+OCC3D_FREE = 17  # Occ3D's free label (the generator's labels are 0 free, 1..16)
+MASK_RAY_STRIDE = 2  # camera-mask rays: every 2nd pixel of data.image_size in each direction
 
 log = logging.getLogger(__name__)
 
@@ -47,10 +56,15 @@ def scene_samples(args):
     lidar2world = rig.pose(np.eye(3), origin)
     ego2global = world2global @ lidar2world @ np.linalg.inv(lidar2ego)
     name = f'synthetic-{tokens[f]}'
-    occ_rel = f'nuscenes_occ/samples/{name}__LIDAR_TOP.pcd.bin.npy'
-    labels = voxelize(scene, cfg['grid_size'], cfg['pc_range'], origin)
-    # voxelize writes no noise label, so the ignore value never occurs
-    _write(os.path.join(root, occ_rel), lambda p: np.save(p, surroundocc.dense_to_sparse(labels, ignore=255)))
+    if cfg['layout'] == 'occ3d':
+      occ_rel = f'gts/{split}-{scene_id:05d}/{tokens[f]}/labels.npz'
+      labels = _occ3d_labels(scene, cfg, k, cam2lidar, lidar2ego, lidar2world)
+      _write(os.path.join(root, occ_rel), lambda p: np.savez_compressed(p, **labels))
+    else:
+      occ_rel = f'nuscenes_occ/samples/{name}__LIDAR_TOP.pcd.bin.npy'
+      labels = voxelize(scene, cfg['grid_size'], cfg['pc_range'], origin)
+      # voxelize writes no noise label, so the ignore value never occurs
+      _write(os.path.join(root, occ_rel), lambda p: np.save(p, surroundocc.dense_to_sparse(labels, ignore=255)))
     cams = {}
     for c, cam in enumerate(rig.CAM_NAMES):
       img, _, _ = render(scene, k[c], lidar2world @ cam2lidar[c], hw, rng)
@@ -70,13 +84,28 @@ def scene_samples(args):
     for cam in cams.values():
       cam['timestamp'] = stamp
     infos.append(dict(
-      lidar_path=f'samples/LIDAR_TOP/{name}__LIDAR_TOP.pcd.bin', occ_path=occ_rel, token=tokens[f],
+      lidar_path=f'samples/LIDAR_TOP/{name}__LIDAR_TOP.pcd.bin',
+      **{'occ_gt_path' if cfg['layout'] == 'occ3d' else 'occ_path': occ_rel}, token=tokens[f],
       prev=tokens[f - 1] if f else '', next=tokens[f + 1] if f + 1 < frames else '', can_bus=np.zeros(18),
       frame_idx=f, sweeps=[], scene_token=f'{split}-{scene_id:05d}', timestamp=stamp, lidar_token=f'{tokens[f]}-L',
       lidar2ego_translation=list(rig.LIDAR2EGO_TRANSLATION), lidar2ego_rotation=list(rig.LIDAR2EGO_ROTATION),
       ego2global_translation=ego2global[:3, 3].tolist(),
       ego2global_rotation=rig.matrix_to_quat(ego2global[:3, :3]).tolist(), cams=cams))
   return infos
+
+
+def _occ3d_labels(scene, cfg, k, cam2lidar, lidar2ego, lidar2world) -> dict:
+  """Occ3D labels.npz arrays of one keyframe: the scene voxelised in the ego frame, the visibility masks."""
+  grid2world = lidar2world @ np.linalg.inv(lidar2ego)  # the ego frame (level, as the LiDAR)
+  yaw = float(np.arctan2(grid2world[1, 0], grid2world[0, 0]))
+  labels = voxelize(scene, cfg['grid_size'], cfg['pc_range'], grid2world[:3, 3], yaw)
+  occupied = labels != 0
+  cam2ego = lidar2ego @ cam2lidar
+  mask_camera = visibility.camera_mask(occupied, cfg['pc_range'], k, cam2ego, tuple(cfg['image_size']),
+                                       stride=MASK_RAY_STRIDE)
+  mask_lidar = visibility.lidar_mask(occupied, cfg['pc_range'], lidar2ego[:3, 3])
+  semantics = np.where(occupied, labels, OCC3D_FREE).astype(np.uint8)
+  return dict(semantics=semantics, mask_lidar=mask_lidar, mask_camera=mask_camera)
 
 
 def _rz(a):
@@ -92,7 +121,7 @@ def plain_config(data_cfg) -> dict:
   """The generation-relevant part of data_cfg as plain python (picklable, comparable)."""
   syn = data_cfg.synthetic
   return dict(image_size=tuple(data_cfg.image_size), grid_size=tuple(data_cfg.grid_size),
-              pc_range=tuple(float(v) for v in data_cfg.pc_range),
+              pc_range=tuple(float(v) for v in data_cfg.pc_range), layout=data_cfg.label_space.name,
               synthetic=dict(num_train=int(syn.num_train), num_val=int(syn.num_val), seed=int(syn.seed),
                              frames_per_scene=syn.frames_per_scene, max_slope_deg=syn.max_slope_deg,
                              jpeg_quality=syn.jpeg_quality))

@@ -4,7 +4,7 @@ each primitive only tests the pixels inside its projected bounding box."""
 import numpy as np
 
 
-def _rays(k, cam2world, hw):
+def rays(k, cam2world, hw):
   """Ray origin [3] and directions [H*W,3] (world) with unit z in the camera: the hit t is the depth."""
   h, w = hw
   v, u = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing='ij')
@@ -80,7 +80,7 @@ def _pixel_boxes(scene, k, world2cam, hw, near=0.05):
 def cast(scene, k, cam2world, hw):
   """Z-buffered ray cast: depth [H,W] (inf = sky), primitive [H,W] (-1 sky, -2 ground), normal [H,W,3]."""
   h, w = hw
-  o, d = _rays(k, cam2world, hw)
+  o, d = rays(k, cam2world, hw)
   depth = np.full(h * w, np.inf)
   prim = np.full(h * w, -1, np.int64)
   normal = np.zeros((h * w, 3))
