@@ -98,25 +98,30 @@ def jax_worker(config: str, folder: pathlib.Path, dtype: str, warmup: int, runs:
   from flax import nnx
 
   from vggt_occ_jax.models.precision import Policy
+  from vggt_occ_jax.models.vggt.aggregator import Aggregator
   from vggt_occ_jax.models.vggt.params import load_aggregator
 
-  model = load_aggregator(folder / 'weights.safetensors', _agg_config(config), policy=Policy.named(dtype))
-  graphdef, state = nnx.split(model)
-  del model
+  cfg = _agg_config(config)
+  policy = Policy.named(dtype).frozen()  # inference: matmul weights stored in the compute dtype
+  # Compiled from shapes before any weight is loaded, so the compiler's peak and the weights never coexist.
+  graphdef, abstract = nnx.split(nnx.eval_shape(lambda: Aggregator(cfg, policy=policy, rngs=nnx.Rngs(0))))
+  b, s, h, w = CONFIGS[config]['images']
+  forward = jax.jit(lambda st, x: nnx.merge(graphdef, st)(x)[0])
+  t0 = time.perf_counter()
+  compiled = forward.lower(abstract, jax.ShapeDtypeStruct((b, s, h, w, 3), jnp.float32)).compile()
+  compile_s = time.perf_counter() - t0
+  _trim()  # the compiler's freed memory
+  rss_compiled = _peak_rss_mb()
+  mem = compiled.memory_analysis()
+  _, state = nnx.split(load_aggregator(folder / 'weights.safetensors', cfg, policy=policy))
   images = jnp.asarray(np.load(folder / 'images.npy').transpose(0, 1, 3, 4, 2))
   jax.block_until_ready((state, images))
   _trim()
   rss_loaded = _peak_rss_mb()
-  forward = jax.jit(lambda st, x: nnx.merge(graphdef, st)(x)[0])
-  t0 = time.perf_counter()
-  compiled = forward.lower(state, images).compile()
-  compile_s = time.perf_counter() - t0
-  _trim()  # the compiler's freed memory
-  mem = compiled.memory_analysis()
   out = _timed(lambda: jax.block_until_ready(compiled(state, images)), warmup, runs)
   return dict(out, side='jax', dtype=dtype, compile_s=round(compile_s, 2), peak_rss_mb=_peak_rss_mb(),
-              peak_rss_by_load_mb=rss_loaded, xla_temp_mb=mem.temp_size_in_bytes / 2**20,
-              xla_output_mb=mem.output_size_in_bytes / 2**20,
+              peak_rss_by_compile_mb=rss_compiled, peak_rss_by_load_mb=rss_loaded,
+              xla_temp_mb=mem.temp_size_in_bytes / 2**20, xla_output_mb=mem.output_size_in_bytes / 2**20,
               params=int(sum(x.size for x in jax.tree.leaves(state))))
 
 

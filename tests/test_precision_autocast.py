@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from conftest import find, fixture_params
+from conftest import find, fixture_params, vggt_aggregator_dirs
 from flax import nnx
 
 from vggt_occ_jax.models import linear
@@ -72,3 +72,19 @@ def test_bf16_block_keeps_autocast_float32_ops():
   assert erfs and all(t.endswith('xf32>') for t in erfs), erfs
   rsqrts = re.findall(r'stablehlo.rsqrt .*: (tensor<[^>]*>)', hlo)  # the 4 LayerNorms (norm1, norm2, q, k)
   assert len(rsqrts) == 4 and all(t.endswith('xf32>') for t in rsqrts), rsqrts
+
+
+@pytest.mark.parametrize('d', fixture_params(vggt_aggregator_dirs()[:1], ids=lambda p: p.name))
+def test_frozen_policy_bf16_weights_same_outputs(d):
+  """frozen(): matmul weights stored in bf16 (half the memory), outputs bit-identical to casting at use."""
+  policy = Policy.named('bfloat16')
+  images = jnp.asarray(np.load(d / 'inputs.npz')['images'].transpose(0, 1, 3, 4, 2))
+  run = nnx.jit(lambda m, x: m(x)[0])
+  models = [load_aggregator(d / 'weights.safetensors', d / 'config.json', policy=p) for p in (policy, policy.frozen())]
+  kernels = [nnx.state(m, lambda path, _: path[-1] == 'kernel') for m in models]
+  assert {a.dtype for a in jax.tree.leaves(kernels[0])} == {jnp.dtype(jnp.float32)}
+  assert {a.dtype for a in jax.tree.leaves(kernels[1])} == {jnp.dtype(jnp.bfloat16)}
+  gammas = nnx.state(models[1], lambda path, _: path[-1] == 'gamma')
+  assert {a.dtype for a in jax.tree.leaves(gammas)} == {jnp.dtype(jnp.float32)}
+  for a, b in zip(*(run(m, images) for m in models)):
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

@@ -5,7 +5,7 @@ the result rounded to the compute dtype: with bf16 compute this is torch autocas
 it is also the fast form: a bf16 x bf16 -> f32 dot runs on AMX through YNNPACK (~1.5 TFLOP/s on 2 Xeon cores
 against ~0.25 for float32), while a bf16 -> bf16 dot is upcast to a float32 dot. With a float32 (or float64)
 policy these are ``nnx.Linear`` / ``nnx.Conv``. Same params (Linear kernel [in, out], Conv kernel
-[*window, in, out], bias [out]) in the policy's param dtype.
+[*window, in, out], bias [out]) in the policy's weight dtype.
 """
 
 import jax
@@ -17,7 +17,7 @@ from vggt_occ_jax.models.precision import Policy
 def _policy_kwargs(policy: Policy) -> dict:
   if not isinstance(policy, Policy):
     raise TypeError(f'expected a precision.Policy, got {policy!r}')
-  return dict(dtype=policy.compute_dtype, param_dtype=policy.param_dtype, preferred_element_type=policy.float_dtype)
+  return dict(dtype=policy.compute_dtype, param_dtype=policy.weight_dtype, preferred_element_type=policy.float_dtype)
 
 
 class Linear(nnx.Linear):

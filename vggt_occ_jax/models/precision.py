@@ -8,7 +8,10 @@ It follows ``torch.autocast(device, torch.bfloat16)``'s numerics:
   and output), softmax, the residual stream, LayerScale (a bf16 result times a float32 gamma promotes to
   float32 in torch), RoPE, position embeddings, GELU (the erf form, torch's ``nn.GELU()``) and the tokens
   between blocks. With a float32 policy every op is float32, so the fp32 path is plain float32.
-- parameters are stored in ``param_dtype`` (float32: the master copy).
+- parameters are stored in ``param_dtype`` (float32: the master copy), the matmul / conv weights (kernels and
+  their biases) in ``weight_dtype``: ``param_dtype`` unless the policy is ``frozen()`` (weights that are never
+  trained), where they are stored in the compute dtype: autocast rounds them to bf16 at use, so the outputs
+  are bit-identical, with half the weight memory in bf16.
 """
 
 from __future__ import annotations
@@ -25,13 +28,17 @@ DTYPES = {'float32': jnp.float32, 'bfloat16': jnp.bfloat16, 'float64': jnp.float
 
 @dataclasses.dataclass(frozen=True)
 class Policy:
-  """compute_dtype: matmul / conv operands and results; param_dtype: stored parameters."""
+  """compute_dtype: matmul / conv operands and results; param_dtype: stored parameters; weight_dtype: stored
+  matmul / conv weights (None: param_dtype)."""
 
   compute_dtype: Any = jnp.float32
   param_dtype: Any = jnp.float32
+  weight_dtype: Any = None
 
   def __post_init__(self):
-    for name in ('compute_dtype', 'param_dtype'):
+    if self.weight_dtype is None:
+      object.__setattr__(self, 'weight_dtype', self.param_dtype)
+    for name in ('compute_dtype', 'param_dtype', 'weight_dtype'):
       object.__setattr__(self, name, jnp.dtype(getattr(self, name)))
 
   @classmethod
@@ -41,6 +48,10 @@ class Policy:
       raise ValueError(f'unknown precision {name!r}, expected one of {sorted(DTYPES)}')
     dtype = DTYPES[name]
     return cls(dtype, jnp.float64 if name == 'float64' else jnp.float32)
+
+  def frozen(self) -> Policy:
+    """This policy for weights that are never trained: matmul / conv weights stored in the compute dtype."""
+    return dataclasses.replace(self, weight_dtype=self.compute_dtype)
 
   @property
   def float_dtype(self) -> jnp.dtype:

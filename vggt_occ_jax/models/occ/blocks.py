@@ -91,8 +91,8 @@ class DWConv3d(nnx.Module):
   def __init__(self, dim: int, *, policy: Policy = Policy(), rngs: nnx.Rngs):
     self.policy = policy
     init = nnx.initializers.lecun_normal()
-    self.kernel = nnx.Param(init(rngs.params(), (3, 3, 3, 1, dim), policy.param_dtype))
-    self.bias = nnx.Param(jnp.zeros((dim,), policy.param_dtype))
+    self.kernel = nnx.Param(init(rngs.params(), (3, 3, 3, 1, dim), policy.weight_dtype))
+    self.bias = nnx.Param(jnp.zeros((dim,), policy.weight_dtype))
 
   def __call__(self, x: jax.Array) -> jax.Array:
     """-> [B,X,Y,Z,C] in the compute dtype."""

@@ -114,8 +114,8 @@ class PatchUpsample(nnx.Module):
 
   def __init__(self, cin: int, cout: int, k: int, *, policy: Policy, rngs: nnx.Rngs):
     self.k, self.policy = k, policy
-    self.kernel = nnx.Param(TORCH_LINEAR_INIT(rngs.params(), (k, k, cin, cout), policy.param_dtype))
-    self.bias = nnx.Param(jnp.zeros((cout,), policy.param_dtype))
+    self.kernel = nnx.Param(TORCH_LINEAR_INIT(rngs.params(), (k, k, cin, cout), policy.weight_dtype))
+    self.bias = nnx.Param(jnp.zeros((cout,), policy.weight_dtype))
 
   def __call__(self, x: jax.Array) -> jax.Array:  # [N, h, w, I] -> [N, k*h, k*w, O] in the compute dtype
     n, h, w, _ = x.shape

@@ -157,7 +157,7 @@ def apply_rules(tensors: Mapping[str, object], rules: Iterable[Rule], targets: M
   out = {}
   for path, slot in slots.items():
     if slot.stacked:
-      out[path] = np.stack([converted[(path, i)] for i in range(slot.shape[0])]).astype(np.float32)
+      out[path] = np.stack([converted.pop((path, i)) for i in range(slot.shape[0])]).astype(np.float32, copy=False)
     else:
-      out[path] = np.asarray(converted[(path, None)], np.float32)
+      out[path] = np.asarray(converted.pop((path, None)), np.float32)
   return out

@@ -127,9 +127,18 @@ def unstack(blocks: nnx.Module, remat: bool):
   return (jax.checkpoint(apply, prevent_cse=False) if remat else apply), params
 
 
+def _index(a: jax.Array, i) -> jax.Array:
+  if a.dtype == jnp.bfloat16:
+    # XLA:CPU runs a bf16 dynamic-slice in float32, converting the whole stack first (a float32 copy of every
+    # bf16 weight, hoisted out of the scan); slicing the 16-bit pattern keeps it a plain copy of one row.
+    bits = jax.lax.dynamic_index_in_dim(jax.lax.bitcast_convert_type(a, jnp.uint16), i, keepdims=False)
+    return jax.lax.bitcast_convert_type(bits, jnp.bfloat16)
+  return jax.lax.dynamic_index_in_dim(a, i, keepdims=False)
+
+
 def row(params, i):
   """Block i's params from a stacked tree (i may be traced)."""
-  return jax.tree.map(lambda a: jax.lax.dynamic_index_in_dim(a, i, keepdims=False), params)
+  return jax.tree.map(lambda a: _index(a, i), params)
 
 
 def keep_buffer(depth: int, keep: Sequence[int], like: jax.ShapeDtypeStruct):

@@ -65,15 +65,23 @@ def _strip(tensors: Mapping[str, object], prefix: str) -> dict[str, object]:
   return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
 
 
-def fill(module: nnx.Module, arrays: Mapping[keymap.Path, np.ndarray]) -> nnx.Module:
-  """Writes {nnx path: array} into the module's Params (in place); returns the module."""
-  nnx.update(module, nnx.from_flat_state({p: jnp.asarray(a, jnp.float32) for p, a in arrays.items()}))
+def fill(module: nnx.Module, arrays: dict[keymap.Path, np.ndarray]) -> nnx.Module:
+  """Moves {nnx path: array} into the module's Params, each cast to its param's dtype (in place; `arrays` is
+  emptied as it goes, so host copies are freed one by one); returns the module."""
+  dtypes = {p: v.dtype for p, v in nnx.to_flat_state(nnx.state(module, nnx.Param))}
+  flat = {}
+  while arrays:
+    path, a = arrays.popitem()
+    flat[path] = jnp.asarray(a, dtypes.get(path, jnp.float32))
+    del a
+  nnx.update(module, nnx.from_flat_state(flat))
   return module
 
 
 def convert_module(module: nnx.Module, tensors: Mapping[str, np.ndarray], *, strict: bool = True) -> nnx.Module:
   """Fills `module` from torch tensors (keys relative to the module). strict=False ignores extra keys."""
   arrays = keymap.apply_rules(tensors, rules_for(module), param_shapes(module), allow_unexpected=not strict)
+  del tensors  # the stacked layers are copies: the caller's temporary dict need not outlive the conversion
   return fill(module, arrays)
 
 
