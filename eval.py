@@ -6,8 +6,10 @@ r"""Evaluates a trained VGGT-Occ checkpoint (EMA params) on a split, with T = 1 
       --workdir runs/surroundocc_nuscenes --step best
 
 Writes <out>/<split>_T<T>_step<step>.json (metrics, counts) and .md (the paper's Table 1 layout: IoU, mIoU,
-16 classes), and with --visualize N, N PNGs under <out>/<split>_T<T>_step<step>/ (six images, BEV
-predictions per scale with the fusion gates between them, ground truth). <out> defaults to <workdir>/eval.
+16 classes; with the Occ3D label space the challenge's: camera-mask mIoU and the 17 classes, `others` included,
+the LiDAR-mask and unmasked mIoU in the JSON), and with --visualize N, N PNGs under
+<out>/<split>_T<T>_step<step>/ (six images, BEV predictions per scale with the fusion gates between them, ground
+truth). <out> defaults to <workdir>/eval.
 """
 
 from absl import app, flags, logging

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from configs import synthetic_tiny
+from configs import synthetic_occ3d, synthetic_tiny
 from vggt_occ_jax import config
+from vggt_occ_jax import metrics as metrics_lib
 from vggt_occ_jax.train import evaluate as ev
 
 GRID = (4, 4, 2)
@@ -18,13 +19,13 @@ SPACE = config.parse(synthetic_tiny.get_config()).data.label_space  # SurroundOc
 class TablePredictor(nnx.Module):
   """Stands in for VGGTOcc: sample b predicts table[id], id = images[b,0,0,0,0] * 255 (a known answer)."""
 
-  def __init__(self, table: np.ndarray):
+  def __init__(self, table: np.ndarray, num_classes: int = 17):
     self.table = nnx.Variable(jnp.asarray(table, jnp.int32))
-    self.bias = nnx.Param(jnp.zeros((17,), jnp.float32))  # a param, so EMA-style states have something
+    self.bias = nnx.Param(jnp.zeros((num_classes,), jnp.float32))  # a param, so EMA-style states have something
 
   def __call__(self, images, intrinsics, lidar2cam, *, return_gates=False):
     ids = jnp.round(images[:, 0, 0, 0, 0] * 255).astype(jnp.int32)
-    fine = jax.nn.one_hot(self.table[...][ids], 17) + self.bias[...]
+    fine = jax.nn.one_hot(self.table[...][ids], self.bias.shape[0]) + self.bias[...]
     coarse = fine[:, ::2, ::2, ::2]
     out = dict(logits=[coarse, fine])
     if return_gates:
@@ -95,3 +96,21 @@ def test_predict_fn_returns_per_scale_argmax_and_gates(setup):
   out = ev.make_predict_fn(graphdef)(states, ev.model_inputs(batch))
   np.testing.assert_array_equal(np.asarray(out['pred'][-1]), pred[:2])
   assert out['pred'][0].shape == (2, 2, 2, 1) and out['gates'][0].shape == (2, 2, 2, 1, 3)
+
+
+def test_evaluate_occ3d_counts_under_the_masks_with_a_padded_last_batch():
+  """Occ3D label space: the loop reads the two masks, pads the short last batch with masks 0, and gives the
+  official metric's confusion matrices (metrics.Occ3DMetrics on the whole split at once)."""
+  space = config.parse(synthetic_occ3d.get_config()).data.label_space
+  rng = np.random.default_rng(1)
+  pred = rng.integers(0, 18, (NUM,) + GRID).astype(np.uint8)
+  gt = rng.integers(0, 18, (NUM,) + GRID).astype(np.uint8)
+  masks = {k: (rng.random(gt.shape) < 0.6).astype(np.uint8) for k in ev.MASK_KEYS}
+  model = TablePredictor(pred, num_classes=18)
+  batches = [dict(b, **{k: m[b['index']] for k, m in masks.items()}) for b in _batches(gt, 2)]  # 2, 2, 1
+  res = ev.evaluate(model, batches, space, progress=False)
+  ref = metrics_lib.Occ3DMetrics(18, space.free)
+  ref.update(pred, gt, masks['mask_camera'], masks['mask_lidar'])
+  np.testing.assert_array_equal(np.asarray(res['counts']), ref.hist)
+  assert res['miou'] == ref.compute('camera')['miou'] and res['miou_lidar'] == ref.compute('lidar')['miou']
+  assert len(res['per_class']) == 17 and res['num_samples'] == NUM
