@@ -36,7 +36,7 @@ def random_batch(cfg, batch: int, seed: int = 0) -> dict:
               intrinsics=np.broadcast_to(np.tile(k, (cfg.data.num_frames, 1, 1)), (batch, s, 3, 3)).astype(np.float32),
               lidar2cam=np.broadcast_to(np.tile(np.linalg.inv(cam2lidar), (cfg.data.num_frames, 1, 1)),
                                         (batch, s, 4, 4)).astype(np.float32),
-              occ=occ)
+              camera_model=np.zeros((batch, s), np.int32), distortion=np.zeros((batch, s, 4), np.float32), occ=occ)
 
 
 def child(args):

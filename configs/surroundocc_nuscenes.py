@@ -44,6 +44,9 @@ def get_config() -> ml_collections.ConfigDict:
   data.read_prefetch = config_dict.placeholder(int)  # records read ahead (None: two batches)
   data.with_labels = True
   data.occ_root = config_dict.placeholder(str)  # GT .npy folder (None: each info's occ_path)
+  # True: every camera is read as a pinhole with its K, its model and distortion dropped (the control of a
+  # fisheye rig: the same images through the wrong camera model).
+  data.ignore_distortion = False
   data.augment = ml_collections.ConfigDict()
   data.augment.flip = True
   data.augment.rotate_deg = 5.4
@@ -57,6 +60,7 @@ def get_config() -> ml_collections.ConfigDict:
   data.synthetic.max_slope_deg = 1.0
   data.synthetic.jpeg_quality = 95
   data.synthetic.workers = 8
+  data.synthetic.rig = 'nuscenes'  # 'nuscenes' (six pinhole cameras) | 'fisheye4' (four OpenCV fisheyes)
   data.label_space = label_spaces.surroundocc()  # classes, free / ignore labels, colours, GT layout and metric
 
   model = config.model = ml_collections.ConfigDict()

@@ -68,6 +68,13 @@ def _cam(key, value, cam='CAM_BACK'):
   return edit
 
 
+def _fisheye(dist):
+  def edit(cfg, data):
+    data['infos'][1]['cams']['CAM_BACK'].update(camera_model='fisheye', distortion=dist)
+    _write_infos(cfg, data)
+  return edit
+
+
 def _drop_cam(cfg, data):
   del data['infos'][1]['cams']['CAM_BACK_LEFT']
   _write_infos(cfg, data)
@@ -97,6 +104,13 @@ CASES = {
   'singular rotation': (_cam('sensor2lidar_rotation', np.zeros((3, 3))), r'CAM_BACK: bad calibration'),
   'scaled rotation': (_cam('sensor2lidar_rotation', 2 * np.eye(3)), r'CAM_BACK: extrinsic rotation is not'),
   'five cameras': (_drop_cam, r'infos_train\.pkl: expected cameras .* frame 0 has'),
+  'unknown camera model': (_cam('camera_model', 'orthographic'), r"CAM_BACK: camera_model 'orthographic' is not"),
+  'fisheye with 5 coefficients': (_fisheye([0.1, 0, 0, 0, 0]),
+                                  r'CAM_BACK: distortion has 5 value\(s\) for a fisheye camera, expected 4'),
+  'fisheye without distortion': (_fisheye(None), r'CAM_BACK: distortion has 0 value\(s\) for a fisheye'),
+  'pinhole with distortion': (_cam('distortion', [0.1, 0.0, 0.0, 0.0]),
+                              r'CAM_BACK: distortion has 4 value\(s\) for a pinhole camera, expected none'),
+  'nan distortion': (_fisheye([0.1, np.nan, 0, 0]), r'CAM_BACK: distortion \[0\.1, nan, 0\.0, 0\.0\] is not finite'),
 }
 
 

@@ -75,7 +75,7 @@ def test_labels_agree_with_the_rendered_depth(dataset):
   sample = pipeline.make_source(cfg, 'train')[0]
   scene = synthetic.make_scene(synthetic.scene_rng(cfg.synthetic.seed, 'train', 0), cfg.synthetic.frames_per_scene,
                                cfg.synthetic.max_slope_deg)
-  k, cam2lidar, _ = synthetic_dataset._cameras(cfg.image_size)
+  _, k, _, cam2lidar = synthetic_dataset.cameras(cfg.synthetic.rig, cfg.image_size)
   lo, vs = np.asarray(cfg.pc_range[:3]), np.asarray(cfg.voxel_size)
   hits = []
   for c in range(6):

@@ -25,7 +25,8 @@ def test_batch_format(cfg):
   (b,) = _batches(cfg, 1)
   bsz, (h, w), s = cfg.batch_size, cfg.image_size, 6 * cfg.num_frames
   expect = dict(images=((bsz, s, h, w, 3), np.uint8), intrinsics=((bsz, s, 3, 3), np.float32),
-                lidar2cam=((bsz, s, 4, 4), np.float32), occ=((bsz, *cfg.grid_size), np.uint8),
+                lidar2cam=((bsz, s, 4, 4), np.float32), camera_model=((bsz, s), np.int32),
+                distortion=((bsz, s, 4), np.float32), occ=((bsz, *cfg.grid_size), np.uint8),
                 index=((bsz,), np.int32))
   assert set(b) == set(expect)
   for key, (shape, dtype) in expect.items():

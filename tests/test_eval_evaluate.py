@@ -23,7 +23,7 @@ class TablePredictor(nnx.Module):
     self.table = nnx.Variable(jnp.asarray(table, jnp.int32))
     self.bias = nnx.Param(jnp.zeros((num_classes,), jnp.float32))  # a param, so EMA-style states have something
 
-  def __call__(self, images, intrinsics, lidar2cam, *, return_gates=False):
+  def __call__(self, images, intrinsics, lidar2cam, camera_model, distortion, *, return_gates=False):
     ids = jnp.round(images[:, 0, 0, 0, 0] * 255).astype(jnp.int32)
     fine = jax.nn.one_hot(self.table[...][ids], self.bias.shape[0]) + self.bias[...]
     coarse = fine[:, ::2, ::2, ::2]
@@ -47,7 +47,9 @@ def _batches(gt, batch_size):
     images = np.zeros((len(ids), 6, 14, 14, 3), np.uint8)
     images[:, 0, 0, 0, 0] = ids
     yield dict(images=images, intrinsics=np.tile(np.eye(3, dtype=np.float32), (len(ids), 6, 1, 1)),
-               lidar2cam=np.tile(np.eye(4, dtype=np.float32), (len(ids), 6, 1, 1)), occ=gt[ids],
+               lidar2cam=np.tile(np.eye(4, dtype=np.float32), (len(ids), 6, 1, 1)),
+               camera_model=np.zeros((len(ids), 6), np.int32), distortion=np.zeros((len(ids), 6, 4), np.float32),
+               occ=gt[ids],
                index=ids.astype(np.int32))
 
 
@@ -70,7 +72,7 @@ def setup():
 
 def test_evaluate_counts_a_known_prediction(setup):
   pred, gt, model, step = setup
-  res = ev.evaluate(model, _batches(gt, 2), SPACE, eval_step=step, progress=False)
+  res = ev.evaluate(model, _batches(gt, 2), SPACE, num_cameras=6, eval_step=step, progress=False)
   counts = _hand_counts(pred, gt)
   np.testing.assert_array_equal(np.asarray(res['counts']), counts)
   assert res['num_samples'] == NUM and res['num_frames'] == 1
@@ -83,9 +85,9 @@ def test_evaluate_counts_a_known_prediction(setup):
 def test_evaluate_flushes_int32_counts_and_stops_at_num_batches(setup, monkeypatch):
   pred, gt, model, step = setup
   monkeypatch.setattr(ev, 'INT32_MAX', 2 * int(np.prod(GRID)))  # forces a host flush every second batch
-  res = ev.evaluate(model, _batches(gt, 1), SPACE, eval_step=step, progress=False)
+  res = ev.evaluate(model, _batches(gt, 1), SPACE, num_cameras=6, eval_step=step, progress=False)
   np.testing.assert_array_equal(np.asarray(res['counts']), _hand_counts(pred, gt))
-  res = ev.evaluate(model, _batches(gt, 1), SPACE, num_batches=3, eval_step=step, progress=False)
+  res = ev.evaluate(model, _batches(gt, 1), SPACE, num_cameras=6, num_batches=3, eval_step=step, progress=False)
   np.testing.assert_array_equal(np.asarray(res['counts']), _hand_counts(pred[:3], gt[:3]))
 
 
@@ -108,7 +110,7 @@ def test_evaluate_occ3d_counts_under_the_masks_with_a_padded_last_batch():
   masks = {k: (rng.random(gt.shape) < 0.6).astype(np.uint8) for k in ev.MASK_KEYS}
   model = TablePredictor(pred, num_classes=18)
   batches = [dict(b, **{k: m[b['index']] for k, m in masks.items()}) for b in _batches(gt, 2)]  # 2, 2, 1
-  res = ev.evaluate(model, batches, space, progress=False)
+  res = ev.evaluate(model, batches, space, num_cameras=6, progress=False)
   ref = metrics_lib.Occ3DMetrics(18, space.free)
   ref.update(pred, gt, masks['mask_camera'], masks['mask_lidar'])
   np.testing.assert_array_equal(np.asarray(res['counts']), ref.hist)

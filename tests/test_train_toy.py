@@ -47,7 +47,7 @@ class ToyOcc(nnx.Module):
     self.voxels = nnx.Param(0.02 * jax.random.normal(rngs.params(), (int(np.prod(GRID)), width)))
     self.head = nnx.Linear(width, 17, rngs=rngs)
 
-  def __call__(self, images, intrinsics, lidar2cam, return_gates=False):
+  def __call__(self, images, intrinsics, lidar2cam, camera_model=None, distortion=None, return_gates=False):
     del lidar2cam
     b = images.shape[0]
     feats = images.mean(axis=(2, 3)).reshape(b, -1) + 0.0 * intrinsics[:, :, 0, 0].sum(-1, keepdims=True)
@@ -80,7 +80,8 @@ def toy_records(seed: int = 0) -> list[dict]:
     occ[..., 2:] = 0
     occ[0, 0, 0] = 255
     records.append(dict(images=images, intrinsics=np.tile(np.eye(3, dtype=np.float32), (6, 1, 1)),
-                        lidar2cam=np.tile(np.eye(4, dtype=np.float32), (6, 1, 1)), occ=occ))
+                        lidar2cam=np.tile(np.eye(4, dtype=np.float32), (6, 1, 1)),
+                        camera_model=np.zeros(6, np.int32), distortion=np.zeros((6, 4), np.float32), occ=occ))
   return records
 
 

@@ -21,6 +21,7 @@ import typing
 from collections.abc import Mapping
 from typing import Any
 
+from vggt_occ_jax.data.rig import SYNTHETIC_RIGS
 from vggt_occ_jax.errors import UserError
 from vggt_occ_jax.models.vggt.config import AggregatorConfig
 
@@ -52,6 +53,10 @@ class SyntheticConfig:
   max_slope_deg: float
   jpeg_quality: int
   workers: int  # generator processes (at most the CPU count)
+  rig: str  # 'nuscenes' (the six pinhole cameras of data/rig.py) | 'fisheye4' (four OpenCV fisheyes)
+
+  def __post_init__(self):
+    _choice('config.data.synthetic.rig', self.rig, SYNTHETIC_RIGS)
 
 
 BENCHMARKS = ('surroundocc', 'occ3d')
@@ -112,6 +117,7 @@ class DataConfig:
   skip_bad_samples: bool
   with_labels: bool
   occ_root: str | None  # GT .npy folder (None: each info's occ_path)
+  ignore_distortion: bool  # read every camera as a pinhole with its K (a control for fisheye rigs)
   synthetic: SyntheticConfig
   label_space: LabelSpaceConfig
 
@@ -120,11 +126,19 @@ class DataConfig:
     if self.kind != 'synthetic' and self.kind != self.label_space.name:
       raise ConfigError(f'config.data.kind={self.kind!r} reads {self.kind} labels, but '
                         f'config.data.label_space.name={self.label_space.name!r}')
+    if self.kind == 'synthetic' and self.label_space.name == 'occ3d' and self.synthetic.rig != 'nuscenes':
+      raise ConfigError(f'config.data.synthetic.rig={self.synthetic.rig!r}: the synthetic occ3d layout ray marches '
+                        "its camera mask through the pinhole 'nuscenes' rig only")
 
   @property
   def voxel_size(self) -> tuple[float, float, float]:
     """Metres per voxel of the finest grid along x, y, z."""
     return tuple((self.pc_range[a + 3] - self.pc_range[a]) / self.grid_size[a] for a in range(3))
+
+  @property
+  def cam_names(self) -> tuple[str, ...]:
+    """The cameras of every sample, in order: SurroundOcc's six, or the synthetic rig's."""
+    return SYNTHETIC_RIGS[self.synthetic.rig] if self.kind == 'synthetic' else SYNTHETIC_RIGS['nuscenes']
 
 
 @dataclasses.dataclass(frozen=True)
@@ -257,6 +271,9 @@ class Config:
     if self.model.num_classes != self.data.label_space.num_classes:
       raise ConfigError(f'config.model.num_classes={self.model.num_classes} but config.data.label_space has '
                         f'{self.data.label_space.num_classes} labels')
+    if self.model.num_cameras != len(self.data.cam_names):
+      raise ConfigError(f'config.model.num_cameras={self.model.num_cameras} but the data has '
+                        f'{len(self.data.cam_names)} cameras {self.data.cam_names}')
 
 
 def _plain(value):

@@ -5,8 +5,9 @@
   batch = next(it)                       # grain.checkpoint.CheckpointSave(it) / CheckpointRestore(it) for orbax
 
 Batch (numpy): images uint8 [B,S,H,W,3], intrinsics float32 [B,S,3,3], lidar2cam float32 [B,S,4,4],
-occ uint8 [B,X,Y,Z] (when data.with_labels, default on; Occ3D adds mask_camera / mask_lidar uint8 [B,X,Y,Z]),
-index int32 [B]; B = data.batch_size // process_count.
+camera_model int32 [B,S] (0 pinhole, 1 fisheye), distortion float32 [B,S,4], occ uint8 [B,X,Y,Z] (when
+data.with_labels, default on; Occ3D adds mask_camera / mask_lidar uint8 [B,X,Y,Z]), index int32 [B];
+B = data.batch_size // process_count.
 
 Reproducibility: grain's IndexSampler draws a new permutation per epoch from `seed`, and gives record number n
 of this run (epoch * len + position) the rng Philox(seed + n); the augmentation draws only from that rng, so the
@@ -38,7 +39,7 @@ def make_source(data_cfg, split) -> surroundocc.SurroundOccSource:
   return cls(
     data_cfg.root, info_path(data_cfg, split), data_cfg.image_size, data_cfg.grid_size, data_cfg.label_space,
     num_frames=data_cfg.num_frames, with_labels=data_cfg.with_labels, occ_root=data_cfg.occ_root,
-    skip_bad=data_cfg.skip_bad_samples)
+    skip_bad=data_cfg.skip_bad_samples, cam_names=data_cfg.cam_names, ignore_distortion=data_cfg.ignore_distortion)
 
 
 class Augment(grain.transforms.RandomMap):

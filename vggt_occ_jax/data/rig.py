@@ -79,3 +79,49 @@ def rig(image_hw=RIG_IMAGE_HW):
     u, _, vt = np.linalg.svd(np.array(rot))  # re-orthonormalise the 9-digit matrix
     cam2lidar.append(pose(u @ vt, t))
   return np.stack(ks), np.stack(cam2lidar)
+
+
+# A surround-view rig of four OpenCV fisheye cameras (the synthetic 'fisheye4' rig): bumper cameras front and
+# back, mirror cameras left and right, each with FISHEYE_HFOV_DEG across the image width (the corners lie outside
+# the lens, theta > FISHEYE_MAX_THETA_DEG) and FISHEYE_DISTORTION (k1..k4, theta_d increasing up to 90 deg).
+FISHEYE_CAM_NAMES = ('CAM_FRONT', 'CAM_RIGHT', 'CAM_BACK', 'CAM_LEFT')
+FISHEYE_HFOV_DEG = 170.0
+FISHEYE_MAX_THETA_DEG = 89.5
+FISHEYE_DISTORTION = (0.03, -0.01, 0.002, -0.0005)
+# Per camera: heading in the LiDAR xy plane, pitch below the horizon (deg), position in the LiDAR frame (m; the
+# LiDAR is 1.84 m above the ground).
+_FISHEYE_MOUNTS = (
+  ((0.0, 1.0), 15.0, (0.0, 2.7, -1.15)),
+  ((1.0, 0.0), 25.0, (1.05, 1.0, -0.85)),
+  ((0.0, -1.0), 15.0, (0.0, -2.0, -1.0)),
+  ((-1.0, 0.0), 25.0, (-1.05, 1.0, -0.85)),
+)
+SYNTHETIC_RIGS = dict(nuscenes=CAM_NAMES, fisheye4=FISHEYE_CAM_NAMES)  # rig name -> its camera names
+
+
+def fisheye_theta_d(theta, dist) -> np.ndarray:
+  """Kannala-Brandt theta_d = theta (1 + k1 theta^2 + ... + k4 theta^8) of incidence angles theta (rad)."""
+  t2 = np.square(theta)
+  k1, k2, k3, k4 = dist
+  return theta * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+
+
+def fisheye_rig(image_hw):
+  """The 'fisheye4' rig for images of (H, W): K [4,3,3], distortion [4,4], cam2lidar [4,4,4] (float64).
+
+  Square pixels, principal point at the image centre, fx = (W / 2) / theta_d(HFOV / 2). Camera frame OpenCV
+  (+x right, +y down, +z forward): cam2lidar's rotation columns are (right, down, forward) in the LiDAR frame.
+  """
+  h, w = image_hw
+  dist = np.asarray(FISHEYE_DISTORTION, np.float64)
+  f = (w / 2) / fisheye_theta_d(np.deg2rad(FISHEYE_HFOV_DEG / 2), dist)
+  k = np.array([[f, 0, w / 2], [0, f, h / 2], [0, 0, 1]])
+  cam2lidar = []
+  for (hx, hy), pitch, t in _FISHEYE_MOUNTS:
+    b = np.deg2rad(pitch)
+    forward = np.array([np.cos(b) * hx, np.cos(b) * hy, -np.sin(b)])
+    right = np.array([hy, -hx, 0.0])
+    down = np.cross(forward, right)
+    cam2lidar.append(pose(np.stack([right, down, forward], 1), t))
+  n = len(_FISHEYE_MOUNTS)
+  return np.tile(k, (n, 1, 1)), np.tile(dist, (n, 1)), np.stack(cam2lidar)

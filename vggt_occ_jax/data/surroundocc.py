@@ -5,8 +5,13 @@ A sample is a dict of numpy arrays:
   images     uint8   [S,H,W,3]  RGB at the model input size (H, W); S = T*6, current time's six cameras first
   intrinsics float32 [S,3,3]    K for (H, W)
   lidar2cam  float32 [S,4,4]    the labels' frame (here the current LiDAR frame) -> camera (column vectors)
+  camera_model int32 [S]        geometry.cameras.CAMERA_MODELS index (0 pinhole, 1 fisheye)
+  distortion float32 [S,4]      fisheye k1..k4 (zeros for a pinhole camera)
   occ        uint8   [X,Y,Z]    0 free, 1..16 classes, label_space.ignore (noise); only with labels on
   index      int32   []         index of the sample in the (timestamp-sorted) info list
+A camera entry of the info may carry `camera_model` ('pinhole' | 'fisheye'; absent: pinhole, as SurroundOcc's
+infos) and `distortion` (the fisheye's [k1, k2, k3, k4]; absent or empty for a pinhole). The reader takes the
+six SurroundOcc cameras by default, or the camera names it is given (a synthetic rig).
 Every defect of the input raises `SampleError` naming the sample and the file; with `skip_bad=True` the
 source logs it, counts it and returns None instead (the pipeline filters those out).
 """
@@ -20,6 +25,7 @@ import numpy as np
 
 from vggt_occ_jax.data import rig
 from vggt_occ_jax.errors import BadFileError, UserError
+from vggt_occ_jax.geometry.cameras import CAMERA_MODELS, DISTORTION_SIZE, PINHOLE
 
 CAM_NAMES = rig.CAM_NAMES
 
@@ -127,6 +133,30 @@ def check_calibration(k, lidar2cam):
   return None
 
 
+def camera_model(model, distortion) -> tuple[int, np.ndarray]:
+  """(model id, float64 [4] distortion) of a camera's `camera_model` name (None: pinhole) and `distortion`
+  (None or [] for a pinhole, which has none; k1..k4, finite, for a fisheye). ValueError names the field."""
+  model = 'pinhole' if model is None else model
+  if model not in CAMERA_MODELS:
+    raise ValueError(f'camera_model {model!r} is not one of {CAMERA_MODELS}')
+  ident = CAMERA_MODELS.index(model)
+  if distortion is None:
+    distortion = []
+  try:
+    dist = np.asarray(distortion, np.float64)
+  except (TypeError, ValueError):
+    dist = None
+  if dist is None or dist.ndim != 1:
+    raise ValueError(f'distortion {distortion!r} is not a list of numbers')
+  want = 0 if ident == PINHOLE else DISTORTION_SIZE
+  if dist.size != want:
+    what = 'none' if ident == PINHOLE else f'{DISTORTION_SIZE} (k1..k4)'
+    raise ValueError(f'distortion has {dist.size} value(s) for a {model} camera, expected {what}')
+  if not np.all(np.isfinite(dist)):
+    raise ValueError(f'distortion {dist.tolist()} is not finite')
+  return ident, dist if ident != PINHOLE else np.zeros(DISTORTION_SIZE)
+
+
 def read_image(path) -> np.ndarray:
   """uint8 [H,W,3] RGB; ValueError if missing, unreadable, truncated or not 3-channel."""
   if not os.path.isfile(path):
@@ -162,14 +192,17 @@ class SurroundOccSource:
     grid_size: (X, Y, Z) of the GT; an .npy index outside it is an error.
     label_space: the labels (`config.LabelSpaceConfig`): a label outside it is an error, noise becomes its ignore.
     num_frames: T; frame t > 0 is the t-th previous keyframe (`prev` token), the first of a scene repeats itself.
+    cam_names: the cameras every info must hold, in this order (default: SurroundOcc's six).
+    ignore_distortion: read every camera as a pinhole with its K (distortion and model dropped): a control.
     with_labels: read the occupancy GT.
     occ_root: if set, GT = occ_root/<basename of lidar_path>.npy instead of the info's occ_path.
     skip_bad: log, count and return None for a bad sample instead of raising.
   """
 
   def __init__(self, root, info_path, image_size, grid_size, label_space, *, num_frames=1, with_labels=True,
-               occ_root=None, skip_bad=False):
+               occ_root=None, skip_bad=False, cam_names=CAM_NAMES, ignore_distortion=False):
     self.root, self.info_path, self.label_space = root, info_path, label_space
+    self.cam_names, self.ignore_distortion = tuple(cam_names), ignore_distortion
     self.image_size, self.grid_size = tuple(image_size), tuple(grid_size)
     self.num_frames, self.with_labels, self.occ_root, self.skip_bad = num_frames, with_labels, occ_root, skip_bad
     self.infos = load_infos(info_path)
@@ -211,12 +244,12 @@ class SurroundOccSource:
       occ2lidar = self.occ2lidar(info)
     except (KeyError, ValueError, np.linalg.LinAlgError) as e:
       fail(self.info_path, f'bad lidar2ego: {e!r}')
-    images, ks, l2cs = [], [], []
+    images, ks, l2cs, models, dists = [], [], [], [], []
     for t, fi in enumerate(self.frame_indices(index)):
       cams = self.infos[fi].get('cams', {})
-      if tuple(cams) != CAM_NAMES:
-        fail(self.info_path, f'expected cameras {list(CAM_NAMES)}, frame {t} has {list(cams)}')
-      for name in CAM_NAMES:
+      if tuple(cams) != self.cam_names:
+        fail(self.info_path, f'expected cameras {list(self.cam_names)}, frame {t} has {list(cams)}')
+      for name in self.cam_names:
         cam = cams[name]
         path = resolve(self.root, cam['data_path'])
         try:
@@ -228,6 +261,12 @@ class SurroundOccSource:
             raise ValueError(f'cam_intrinsic has shape {k.shape}')
         except (KeyError, ValueError, np.linalg.LinAlgError) as e:
           fail(self.info_path, f'{name}: bad calibration: {e!r}')
+        try:
+          model, dist = camera_model(cam.get('camera_model'), cam.get('distortion'))
+        except ValueError as e:
+          fail(self.info_path, f'{name}: {e}')
+        if self.ignore_distortion:
+          model, dist = PINHOLE, np.zeros_like(dist)
         reason = check_calibration(k, l2c)
         if reason:
           fail(self.info_path, f'{name}: {reason}')
@@ -239,8 +278,11 @@ class SurroundOccSource:
         images.append(img)
         ks.append(k)
         l2cs.append(l2c)
+        models.append(model)
+        dists.append(dist)
     sample = dict(images=np.stack(images), intrinsics=np.stack(ks).astype(np.float32),
-                  lidar2cam=np.stack(l2cs).astype(np.float32), index=np.int32(index))
+                  lidar2cam=np.stack(l2cs).astype(np.float32), camera_model=np.asarray(models, np.int32),
+                  distortion=np.stack(dists).astype(np.float32), index=np.int32(index))
     if self.with_labels:
       sample.update(self.read_labels(index, info, fail))
     return sample

@@ -4,6 +4,10 @@ Frames: points are given in the LiDAR frame (+x right, +y forward, +z up); ``lid
 OpenCV camera frame (+x right, +y down, +z forward); ``K`` maps distorted normalised coordinates to pixels of
 an image of ``image_hw = (H, W)`` pixels. ``project`` returns ``uv = (u / W, v / H)``.
 
+``RigCamera`` holds a rig whose cameras may differ in model: a model id per camera (``CAMERA_MODELS`` index:
+0 pinhole, 1 fisheye) and a distortion row of ``DISTORTION_SIZE`` values per camera, which pinhole rows ignore.
+It evaluates both projections and selects per camera, so one static-shape, jittable program serves any rig.
+
 Broadcasting rule: a camera's batch shape ``C = K.shape[:-2]`` (e.g. ``[B, N]``) is matched against the
 *leading* dims of the points: ``points [*C', *R, 3]`` with ``C'`` numpy-broadcastable against ``C``; ``R``
 are extra per-camera point dims. Outputs have shape ``[*broadcast(C, C'), *R]``. Example: cameras ``[B, N]``
@@ -15,6 +19,11 @@ from typing import Any
 import flax.struct
 import jax
 import jax.numpy as jnp
+
+# A camera's model id is its index here (the batch's `camera_model`); fisheye distortion is (k1, k2, k3, k4).
+CAMERA_MODELS = ('pinhole', 'fisheye')
+PINHOLE, FISHEYE = 0, 1
+DISTORTION_SIZE = 4
 
 # SurroundOcc's depth threshold: a point is in front of the camera when depth > DEPTH_EPS.
 DEPTH_EPS = 1e-5
@@ -98,6 +107,17 @@ def _atan_over_r(r2: jax.Array) -> jax.Array:
   return jnp.where(small, 1 - r2 / 3 + r2 * r2 / 5, jnp.arctan(r) / r)
 
 
+def _fisheye_distort(a: jax.Array, b: jax.Array, dist: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """Kannala-Brandt on ideal normalised coordinates a, b [*C, *R]; dist [*C, 1 x len(R), 4] (k1..k4)."""
+  r2 = a * a + b * b
+  ratio = _atan_over_r(r2)  # theta / r
+  t2 = r2 * ratio * ratio  # theta^2
+  k = jnp.moveaxis(dist, -1, 0)
+  poly = 1 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3])))
+  scale = ratio * poly  # theta_d / r
+  return scale * a, scale * b
+
+
 @flax.struct.dataclass
 class FisheyeCamera(_Camera):
   """OpenCV fisheye (Kannala-Brandt) camera, as ``cv2.fisheye.projectPoints``.
@@ -113,10 +133,35 @@ class FisheyeCamera(_Camera):
   image_hw: tuple[int, int] = flax.struct.field(pytree_node=False)
 
   def _distort(self, a, b):
-    r2 = a * a + b * b
-    ratio = _atan_over_r(r2)  # theta / r
-    t2 = r2 * ratio * ratio  # theta^2
-    k = jnp.moveaxis(_expand(self.dist, 1, a.ndim - len(self.batch_shape)), -1, 0)
-    poly = 1 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3])))
-    scale = ratio * poly  # theta_d / r
-    return scale * a, scale * b
+    return _fisheye_distort(a, b, _expand(self.dist, 1, a.ndim - len(self.batch_shape)))
+
+
+@flax.struct.dataclass
+class RigCamera(_Camera):
+  """Cameras of any model each: K [*C, 3, 3], lidar2cam [*C, 4, 4], model [*C] int (``CAMERA_MODELS`` index),
+  dist [*C, 4] (fisheye k1..k4; ignored where the model is pinhole); image_hw static (H, W).
+
+  Both projections are computed for every camera and ``jnp.where`` picks the camera's: a pinhole row equals
+  ``PinholeCamera`` and a fisheye row ``FisheyeCamera`` exactly, values and derivatives (the other branch is
+  finite everywhere, so its zero cotangent stays zero).
+  """
+
+  K: jax.Array
+  lidar2cam: jax.Array
+  model: jax.Array
+  dist: jax.Array
+  image_hw: tuple[int, int] = flax.struct.field(pytree_node=False)
+
+  def _distort(self, a, b):
+    extra = a.ndim - len(self.batch_shape)
+    xf, yf = _fisheye_distort(a, b, _expand(self.dist, 1, extra))
+    fisheye = _expand(self.model, 0, extra) == FISHEYE
+    return jnp.where(fisheye, xf, a), jnp.where(fisheye, yf, b)
+
+
+def rig_camera(intrinsics, lidar2cam, camera_model, distortion, image_hw) -> RigCamera:
+  """A RigCamera from batch arrays (K [*C,3,3], lidar2cam [*C,4,4], camera_model [*C], distortion [*C,4]);
+  geometry in float32."""
+  return RigCamera(jnp.asarray(intrinsics, jnp.float32), jnp.asarray(lidar2cam, jnp.float32),
+                   jnp.asarray(camera_model, jnp.int32), jnp.asarray(distortion, jnp.float32),
+                   image_hw=tuple(int(v) for v in image_hw))

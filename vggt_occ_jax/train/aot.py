@@ -49,12 +49,14 @@ class Job:
 
 
 def batch_spec(cfg: Config, batch: int, sharding, *, labels: bool = True) -> dict:
-  """Abstract uint8 images [B,6T,H,W,3], intrinsics, lidar2cam and (labels) occ [B,X,Y,Z], batch-sharded."""
+  """Abstract uint8 images [B,NT,H,W,3] (N = model.num_cameras), intrinsics, lidar2cam, camera_model,
+  distortion and (labels) occ [B,X,Y,Z], batch-sharded."""
   h, w = cfg.data.image_size
-  s = eval_lib.NUM_CAMERAS * cfg.data.num_frames
+  s = cfg.model.num_cameras * cfg.data.num_frames
   spec = lambda shape, dtype: jax.ShapeDtypeStruct(shape, dtype, sharding=sharding)
   out = dict(images=spec((batch, s, h, w, 3), np.uint8), intrinsics=spec((batch, s, 3, 3), np.float32),
-             lidar2cam=spec((batch, s, 4, 4), np.float32))
+             lidar2cam=spec((batch, s, 4, 4), np.float32), camera_model=spec((batch, s), np.int32),
+             distortion=spec((batch, s, 4), np.float32))
   if labels:
     out['occ'] = spec((batch, *cfg.data.grid_size), np.uint8)
   return out

@@ -90,8 +90,9 @@ def run_eval(cfg, *, split: str = 'val', step: str = 'best', visualize: int = 0,
   put = lambda b: mesh_lib.shard_batch(b, run.batch_sharding)
   loader = lambda: pipeline.make_loader(cfg.data, split, seed=0, shuffle=False, num_epochs=1)
   T = cfg.data.num_frames
-  metrics = eval_lib.evaluate((graphdef, states), loader(), cfg.data.label_space, num_batches=num_batches,
-                              put_batch=put, progress=progress, desc=f'eval[{split}, T={T}]')
+  metrics = eval_lib.evaluate((graphdef, states), loader(), cfg.data.label_space,
+                              num_cameras=cfg.model.num_cameras, num_batches=num_batches, put_batch=put,
+                              progress=progress, desc=f'eval[{split}, T={T}]')
   name = f'{split}_T{T}_step{chosen}'
   out = out or os.path.join(cfg.workdir, 'eval')
   os.makedirs(out, exist_ok=True)

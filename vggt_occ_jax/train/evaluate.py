@@ -18,9 +18,8 @@ from flax import nnx
 from vggt_occ_jax import metrics as metrics_lib
 from vggt_occ_jax.config import LabelSpaceConfig
 
-NUM_CAMERAS = 6
 INT32_MAX = 2**31 - 1
-MODEL_KEYS = ('images', 'intrinsics', 'lidar2cam')
+MODEL_KEYS = ('images', 'intrinsics', 'lidar2cam', 'camera_model', 'distortion')
 MASK_KEYS = ('mask_camera', 'mask_lidar')  # Occ3D's visibility masks [B,X,Y,Z] uint8 0/1
 
 
@@ -87,7 +86,8 @@ def model_inputs(batch: dict) -> dict:
 def _forward(graphdef, states, inputs, return_gates):
   model = nnx.merge(graphdef, *states)
   images = inputs['images'].astype(jnp.float32) / 255.0
-  return model(images, inputs['intrinsics'], inputs['lidar2cam'], return_gates=return_gates)
+  return model(images, inputs['intrinsics'], inputs['lidar2cam'], inputs['camera_model'], inputs['distortion'],
+               return_gates=return_gates)
 
 
 def make_predict_fn(graphdef: nnx.GraphDef, *, return_gates: bool = True) -> Callable:
@@ -140,7 +140,7 @@ def _to_host(counts, shape) -> np.ndarray:
   return np.zeros(shape, np.int64) if counts is None else np.asarray(jax.device_get(counts), np.int64)
 
 
-def evaluate(model_or_state, loader: Iterable[dict], label_space: LabelSpaceConfig, *,
+def evaluate(model_or_state, loader: Iterable[dict], label_space: LabelSpaceConfig, *, num_cameras: int,
              num_batches: int | None = None,
              eval_step: Callable | None = None, put_batch: Callable[[dict], Any] | None = None,
              pad_to: int | None = None, progress: bool = True, desc: str = 'eval') -> dict:
@@ -148,9 +148,10 @@ def evaluate(model_or_state, loader: Iterable[dict], label_space: LabelSpaceConf
 
   Args:
     model_or_state: see `eval_graph_and_state`.
-    loader: iterable of batches with images, intrinsics, lidar2cam, occ (Occ3D: and its masks), one epoch or
+    loader: iterable of batches with MODEL_KEYS and occ (Occ3D: and its masks), one epoch or
       cut by num_batches.
     label_space: the benchmark (metric, classes, ignore label).
+    num_cameras: cameras per time step (T = S / num_cameras is reported).
     num_batches: stop after this many batches (None: the whole loader).
     eval_step: a `make_eval_step(graphdef, label_space)` to reuse across calls (periodic validation compiles once).
     put_batch: places a batch dict on devices (e.g. sharded over the mesh); default jnp.asarray.
@@ -170,7 +171,7 @@ def evaluate(model_or_state, loader: Iterable[dict], label_space: LabelSpaceConf
     if num_batches is not None and i >= num_batches:
       break
     num_samples += int(batch['occ'].shape[0])
-    num_frames = int(batch['images'].shape[1]) // NUM_CAMERAS
+    num_frames = int(batch['images'].shape[1]) // num_cameras
     pad_to = pad_to or int(batch['occ'].shape[0])
     batch = pad_batch({k: batch[k] for k in (*MODEL_KEYS, *keys)}, pad_to, label_space.ignore)
     batch_voxels = int(np.prod(batch['occ'].shape))

@@ -26,7 +26,7 @@ from vggt_occ_jax.train import state as state_lib
 from vggt_occ_jax.train import step as step_lib
 from vggt_occ_jax.train.optimizer import make_optimizer
 
-TRAIN_KEYS = ('images', 'intrinsics', 'lidar2cam', 'occ')
+TRAIN_KEYS = ('images', 'intrinsics', 'lidar2cam', 'camera_model', 'distortion', 'occ')
 
 
 class NonFiniteLossError(RuntimeError):
@@ -147,8 +147,8 @@ def validate(run: Run, task: Task, *, eval_step=None, progress: bool = True) -> 
   num_batches = None if cfg.train.eval_batches < 0 else int(cfg.train.eval_batches)
   put = lambda b: mesh_lib.shard_batch(b, run.batch_sharding)
   return eval_lib.evaluate(eval_lib.ema_model_state(run.graphdef, run.state, run.frozen), task.val_data(cfg),
-                           cfg.data.label_space, num_batches=num_batches, eval_step=eval_step, put_batch=put,
-                           progress=progress)
+                           cfg.data.label_space, num_cameras=cfg.model.num_cameras, num_batches=num_batches,
+                           eval_step=eval_step, put_batch=put, progress=progress)
 
 
 def train(cfg: Config, task: Task, *, resume: bool = False, progress: bool = True,

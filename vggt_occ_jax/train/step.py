@@ -41,7 +41,7 @@ def occupancy_objective(train_cfg: TrainConfig, label_space: LabelSpaceConfig) -
   def objective(model, batch, rng):
     del rng  # the model is deterministic in training
     images = batch['images'].astype(jnp.float32) / 255.0
-    out = model(images, batch['intrinsics'], batch['lidar2cam'])
+    out = model(images, batch['intrinsics'], batch['lidar2cam'], batch['camera_model'], batch['distortion'])
     logits = [x.astype(jnp.float32) for x in out['logits']]
     mask = batch[mask_key(train_cfg)] if train_cfg.loss_mask else None
     return losses.occupancy_loss(

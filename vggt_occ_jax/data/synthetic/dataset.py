@@ -1,9 +1,10 @@
-"""The synthetic dataset on disk: scenes rendered through the nuScenes rig and written in the layout of
-data.label_space.name, so the real loader reads them unchanged:
+"""The synthetic dataset on disk: scenes rendered through a rig (data.synthetic.rig: 'nuscenes', the six pinhole
+cameras of the real rig, or 'fisheye4', four OpenCV fisheyes whose info cameras carry `camera_model` and
+`distortion`) and written in the layout of data.label_space.name, so the real loader reads them unchanged:
 - 'surroundocc': JPEGs, sparse label .npy in the LiDAR frame, info .pkl (SurroundOcc-nuScenes);
-- 'occ3d': JPEGs, `gts/<scene>/<token>/labels.npz` in the ego frame over data.pc_range (semantics: 0..16 -> the
-  same labels with free 17; mask_camera and mask_lidar by ray marching the labels from the six cameras and from
-  the LiDAR, `visibility.py`), info .pkl with `occ_gt_path` (the Occ3D challenge's).
+- 'occ3d' (the nuScenes rig only): JPEGs, `gts/<scene>/<token>/labels.npz` in the ego frame over data.pc_range
+  (semantics: 0..16 -> the same labels with free 17; mask_camera and mask_lidar by ray marching the labels from
+  the six cameras and from the LiDAR, `visibility.py`), info .pkl with `occ_gt_path` (the Occ3D challenge's).
 """
 
 import logging
@@ -27,10 +28,13 @@ MASK_RAY_STRIDE = 2  # camera-mask rays: every 2nd pixel of data.image_size in e
 log = logging.getLogger(__name__)
 
 
-def _cameras(image_hw):
+def cameras(rig_name, image_hw):
+  """-> (camera names, K [N,3,3], distortion [N,4] or None (pinhole), cam2lidar [N,4,4]) of a synthetic rig."""
+  if rig_name == 'fisheye4':
+    k, dist, cam2lidar = rig.fisheye_rig(image_hw)
+    return rig.FISHEYE_CAM_NAMES, k, dist, cam2lidar
   k, cam2lidar = rig.rig(image_hw)
-  lidar2ego = rig.pose(rig.LIDAR2EGO_ROTATION, rig.LIDAR2EGO_TRANSLATION)
-  return k, cam2lidar, lidar2ego
+  return rig.CAM_NAMES, k, None, cam2lidar
 
 
 def scene_rng(seed, split, scene_id) -> np.random.Generator:
@@ -46,7 +50,8 @@ def scene_samples(args):
   frames = syn['frames_per_scene']
   scene = make_scene(rng, frames, syn['max_slope_deg'])
   hw = tuple(cfg['image_size'])
-  k, cam2lidar, lidar2ego = _cameras(hw)
+  names, k, dist, cam2lidar = cameras(syn['rig'], hw)
+  lidar2ego = rig.pose(rig.LIDAR2EGO_ROTATION, rig.LIDAR2EGO_TRANSLATION)
   yaw0 = rng.uniform(-np.pi, np.pi)
   world2global = rig.pose(rig.matrix_to_quat(_rz(yaw0)), (*rng.uniform(-1000, 1000, 2), 0.0))
   tokens = [f'{split}-{scene_id:05d}-{f:02d}' for f in range(frames)]
@@ -66,8 +71,8 @@ def scene_samples(args):
       # voxelize writes no noise label, so the ignore value never occurs
       _write(os.path.join(root, occ_rel), lambda p: np.save(p, surroundocc.dense_to_sparse(labels, ignore=255)))
     cams = {}
-    for c, cam in enumerate(rig.CAM_NAMES):
-      img, _, _ = render(scene, k[c], lidar2world @ cam2lidar[c], hw, rng)
+    for c, cam in enumerate(names):
+      img, _, _ = render(scene, k[c], lidar2world @ cam2lidar[c], hw, rng, dist=None if dist is None else dist[c])
       rel = f'samples/{cam}/{name}__{cam}.jpg'
       _write(os.path.join(root, rel), lambda p, img=img: cv2.imwrite(
         p, cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, syn['jpeg_quality']]))
@@ -80,6 +85,8 @@ def scene_samples(args):
         ego2global_rotation=rig.matrix_to_quat(ego2global[:3, :3]).tolist(),
         timestamp=0, sensor2lidar_rotation=cam2lidar[c][:3, :3].copy(),
         sensor2lidar_translation=cam2lidar[c][:3, 3].copy(), cam_intrinsic=k[c].copy())
+      if dist is not None:
+        cams[cam].update(camera_model='fisheye', distortion=dist[c].tolist())
     stamp = (scene_id * 100 + f) * 500_000 + 1_500_000_000_000_000
     for cam in cams.values():
       cam['timestamp'] = stamp
@@ -124,7 +131,7 @@ def plain_config(data_cfg) -> dict:
               pc_range=tuple(float(v) for v in data_cfg.pc_range), layout=data_cfg.label_space.name,
               synthetic=dict(num_train=int(syn.num_train), num_val=int(syn.num_val), seed=int(syn.seed),
                              frames_per_scene=syn.frames_per_scene, max_slope_deg=syn.max_slope_deg,
-                             jpeg_quality=syn.jpeg_quality))
+                             jpeg_quality=syn.jpeg_quality, rig=syn.rig))
 
 
 def _info_files(data_cfg, root):

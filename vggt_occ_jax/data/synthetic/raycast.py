@@ -1,16 +1,48 @@
-"""Z-buffered ray casting of a scene's boxes, ellipsoids and sloped ground plane through a pinhole camera;
-each primitive only tests the pixels inside its projected bounding box."""
+"""Z-buffered ray casting of a scene's boxes, ellipsoids and sloped ground plane through a pinhole or an OpenCV
+fisheye camera. Through a pinhole each primitive only tests the pixels inside its projected bounding box; through
+a fisheye (where straight edges bend) the rays that pass within its bounding sphere."""
 
 import numpy as np
 
+from vggt_occ_jax.data import rig
+
+
+def fisheye_unproject(xd, yd, dist, max_theta):
+  """Distorted normalised coordinates [N] -> ideal (a, b) = (x/z, y/z) [N] and in_lens [N] (theta < max_theta).
+
+  Inverts theta_d = theta (1 + k1 theta^2 + ... + k4 theta^8) by Newton's method (theta_d increasing on
+  [0, max_theta], as `rig.FISHEYE_DISTORTION`); (a, b) = tan(theta) / theta_d (xd, yd). Outside the lens (a, b) = 0.
+  """
+  theta_d = np.hypot(xd, yd)
+  in_lens = theta_d < rig.fisheye_theta_d(max_theta, dist)
+  theta = np.where(in_lens, theta_d, 0.0)
+  k1, k2, k3, k4 = dist
+  for _ in range(20):
+    t2 = theta * theta
+    slope = 1 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+    theta = theta - (rig.fisheye_theta_d(theta, dist) - np.where(in_lens, theta_d, 0.0)) / slope
+  scale = np.where(in_lens & (theta_d > 1e-12), np.tan(theta) / np.maximum(theta_d, 1e-12), 1.0)
+  scale = np.where(in_lens, scale, 0.0)
+  return scale * xd, scale * yd, in_lens
+
 
 def rays(k, cam2world, hw):
-  """Ray origin [3] and directions [H*W,3] (world) with unit z in the camera: the hit t is the depth."""
+  """Pinhole rays: origin [3] and directions [H*W,3] (world) with unit z in the camera (the hit t is the depth)
+  through the pixel centres."""
   h, w = hw
   v, u = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing='ij')
   pix = np.stack([u.ravel(), v.ravel(), np.ones(h * w)], -1)
   d_cam = pix @ np.linalg.inv(k).T
   return cam2world[:3, 3], d_cam @ cam2world[:3, :3].T
+
+
+def fisheye_rays(k, dist, cam2world, hw):
+  """Fisheye rays (k1..k4 = dist): origin [3], directions [H*W,3] (world, unit z in the camera) through the pixel
+  centres, and in_lens [H*W] (theta < rig.FISHEYE_MAX_THETA_DEG; the other directions are the optical axis)."""
+  o, d = rays(k, np.eye(4), hw)
+  a, b, in_lens = fisheye_unproject(d[:, 0], d[:, 1], dist, np.deg2rad(rig.FISHEYE_MAX_THETA_DEG))
+  d_cam = np.stack([a, b, np.ones_like(a)], -1)
+  return cam2world[:3, 3], d_cam @ cam2world[:3, :3].T, in_lens
 
 
 def _to_local(scene, p, x):
@@ -77,10 +109,28 @@ def _pixel_boxes(scene, k, world2cam, hw, near=0.05):
   return np.stack([y0, y1, x0, x1], -1).astype(np.int64)
 
 
-def cast(scene, k, cam2world, hw):
-  """Z-buffered ray cast: depth [H,W] (inf = sky), primitive [H,W] (-1 sky, -2 ground), normal [H,W,3]."""
+def _sphere_rays(scene, o, d, in_lens):
+  """Per primitive, the indices of the rays (directions d [N,3] from o, in the lens) that pass within its
+  bounding sphere (centre, radius |half|): a superset of the rays that hit it, for any camera model."""
+  unit = d / np.linalg.norm(d, axis=-1, keepdims=True)
+  centre = scene.centre - o  # [P,3]
+  radius2 = np.sum(np.square(scene.half), -1)
+  along = unit @ centre.T  # [N,P]
+  dist2 = np.sum(np.square(centre), -1)
+  near = (dist2 - np.square(np.maximum(along, 0)) <= radius2) & ((along > 0) | (dist2 <= radius2))
+  return [np.flatnonzero(near[:, p] & in_lens) for p in range(len(centre))]
+
+
+def cast(scene, k, cam2world, hw, dist=None):
+  """Z-buffered ray cast through a pinhole (dist None) or a fisheye (dist = k1..k4): depth [H,W] (inf = sky),
+  primitive [H,W] (-1 sky, -2 ground, -3 outside the fisheye's lens), normal [H,W,3], ray origin [3] and
+  directions [H,W,3] (unit z in the camera)."""
   h, w = hw
-  o, d = rays(k, cam2world, hw)
+  if dist is None:
+    o, d = rays(k, cam2world, hw)
+    in_lens = np.ones(h * w, bool)
+  else:
+    o, d, in_lens = fisheye_rays(k, dist, cam2world, hw)
   depth = np.full(h * w, np.inf)
   prim = np.full(h * w, -1, np.int64)
   normal = np.zeros((h * w, 3))
@@ -88,9 +138,17 @@ def cast(scene, k, cam2world, hw):
   denom = d[:, 2] - sx * d[:, 0] - sy * d[:, 1]  # the plane z = ground_z(x, y)
   with np.errstate(divide='ignore', invalid='ignore'):
     tg = (scene.ground_z(o[None, :2])[0] - o[2]) / denom
-  ground = (denom < 0) & (tg > 0)
+  ground = (denom < 0) & (tg > 0) & in_lens
   depth[ground], prim[ground] = tg[ground], -2
   normal[ground] = np.array([-sx, -sy, 1.0]) / np.sqrt(1 + sx * sx + sy * sy)
+  prim[~in_lens] = -3
+  if dist is not None:
+    for p, near in enumerate(_sphere_rays(scene, o, d, in_lens)):
+      if len(near):
+        t, nw = _intersect(scene, p, o, d[near])
+        closer = t < depth[near]
+        depth[near[closer]], prim[near[closer]], normal[near[closer]] = t[closer], p, nw[closer]
+    return depth.reshape(h, w), prim.reshape(h, w), normal.reshape(h, w, 3), o, d.reshape(h, w, 3)
   world2cam = np.linalg.inv(cam2world)
   depth, prim, normal = depth.reshape(h, w), prim.reshape(h, w), normal.reshape(h, w, 3)
   d = d.reshape(h, w, 3)

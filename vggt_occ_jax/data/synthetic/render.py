@@ -31,12 +31,13 @@ def _hash(x, y):
   return np.modf(np.abs(np.sin(x * 12.9898 + y * 78.233) * 43758.5453))[0]
 
 
-def render(scene, k, cam2world, hw, rng=None, flat=False):
+def render(scene, k, cam2world, hw, rng=None, flat=False, dist=None):
   """One camera: RGB uint8 [H,W,3], class [H,W] (0 sky, else the surface's label) and depth [H,W] (inf sky).
 
+  dist: None for a pinhole, the fisheye's k1..k4 otherwise (pixels outside its lens are black, class 0).
   flat: every surface in the plain colour `BASE_COLOUR[class]` (no texture, shading, fog or noise), for tests.
   """
-  depth, prim, normal, o, d = cast(scene, k, cam2world, hw)
+  depth, prim, normal, o, d = cast(scene, k, cam2world, hw, dist)
   hit = np.isfinite(depth)
   x = o + d * np.where(hit, depth, 0)[..., None]
   label = np.where(prim >= 0, scene.label[np.maximum(prim, 0)], 0)
@@ -57,6 +58,7 @@ def render(scene, k, cam2world, hw, rng=None, flat=False):
   colour = np.where(hit[..., None], colour, sky)
   if rng is not None:
     colour = colour + rng.normal(0, 0.015, colour.shape)
+  colour[prim == -3] = 0.0
   return np.clip(np.round(colour * 255), 0, 255).astype(np.uint8), label, depth
 
 

@@ -1,9 +1,11 @@
 """VGGT-Occ: frozen VGGT encoder -> DPT neck pyramid -> density-aware decoder with PA-DA.
 
-``VGGTOcc(model: config.ModelConfig, rngs=...)(images [B,S,H,W,3] in [0,1], intrinsics [B,S,3,3], lidar2cam [B,S,4,4])``
--> dict(logits=[per scale [B,X_s,Y_s,Z_s,17] float32, coarse to fine], gates=[...] with return_gates).
-S = T * num_cameras; the encoder sees all T time steps jointly (VGGT's cross-frame attention), but
-only the current time's cameras (the first ``num_cameras`` frames) go through the neck and are sampled.
+``VGGTOcc(model: config.ModelConfig, rngs=...)(images [B,S,H,W,3] in [0,1], intrinsics [B,S,3,3], lidar2cam [B,S,4,4],
+camera_model [B,S] int, distortion [B,S,4])`` -> dict(logits=[per scale [B,X_s,Y_s,Z_s,17] float32, coarse to
+fine], gates=[...] with return_gates). camera_model / distortion (geometry.cameras: 0 pinhole, 1 fisheye k1..k4)
+may be omitted together for an all-pinhole rig. S = T * num_cameras; the encoder sees all T time steps jointly
+(VGGT's cross-frame attention), but only the current time's cameras (the first ``num_cameras`` frames) go
+through the neck and are sampled.
 With ``model.encoder.kind == 'dinov2'`` a per-view DINOv2 encoder replaces the aggregator (Table 5).
 ``model.dtype`` names the mixed-precision policy (models/precision.py; 'bfloat16': torch-autocast numerics,
 float32 parameters); logits always float32.
@@ -14,7 +16,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from vggt_occ_jax.config import ModelConfig
-from vggt_occ_jax.geometry.cameras import PinholeCamera
+from vggt_occ_jax.geometry import cameras
 from vggt_occ_jax.models.occ.decoder import OccDecoder
 from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.models.vggt.aggregator import Aggregator
@@ -70,13 +72,18 @@ class VGGTOcc(nnx.Module):
       tokens = [jax.lax.stop_gradient(t) for t in tokens]
     return dict(zip(self.layers, tokens)), patch_start_idx
 
-  def __call__(self, images, intrinsics, lidar2cam, *, return_gates: bool = False) -> dict:
+  def __call__(self, images, intrinsics, lidar2cam, camera_model=None, distortion=None, *,
+               return_gates: bool = False) -> dict:
     n = self.num_cameras
     if images.shape[1] % n:
       raise ValueError(f'{images.shape[1]} frames is not a multiple of {n} cameras')
+    if (camera_model is None) != (distortion is None):
+      raise ValueError('camera_model and distortion go together')
+    if camera_model is not None:
+      camera_model, distortion = camera_model[:, :n], distortion[:, :n]
     tokens, patch_start_idx = self.features(images)
     return run_head(self.neck, self.decoder, tokens, patch_start_idx, tuple(images.shape[2:4]),
-                    intrinsics[:, :n], lidar2cam[:, :n], return_gates=return_gates)
+                    intrinsics[:, :n], lidar2cam[:, :n], camera_model, distortion, return_gates=return_gates)
 
 
 def build_neck(model: ModelConfig, dim_in: int, *, policy: Policy, rngs: nnx.Rngs) -> DPTHead:
@@ -91,9 +98,14 @@ def build_decoder(model: ModelConfig, *, policy: Policy, rngs: nnx.Rngs) -> OccD
                     policy=policy, rngs=rngs)
 
 
-def run_head(neck, decoder, tokens, patch_start_idx: int, image_hw, intrinsics, lidar2cam, *,
-             return_gates: bool = False) -> dict:
-  """Neck pyramid + decoder from encoder tokens {layer: [B,N,P,D]} of N cameras with K / lidar2cam [B,N,...]."""
+def run_head(neck, decoder, tokens, patch_start_idx: int, image_hw, intrinsics, lidar2cam, camera_model=None,
+             distortion=None, *, return_gates: bool = False) -> dict:
+  """Neck pyramid + decoder from encoder tokens {layer: [B,N,P,D]} of N cameras with K / lidar2cam [B,N,...],
+  camera_model [B,N] and distortion [B,N,4] (both None: every camera pinhole, ``PinholeCamera``)."""
   feats = neck.pyramid(tokens, image_hw, patch_start_idx)
-  camera = PinholeCamera(intrinsics.astype(jnp.float32), lidar2cam.astype(jnp.float32), image_hw=tuple(image_hw))
+  if camera_model is None:
+    camera = cameras.PinholeCamera(intrinsics.astype(jnp.float32), lidar2cam.astype(jnp.float32),
+                                   image_hw=tuple(image_hw))
+  else:
+    camera = cameras.rig_camera(intrinsics, lidar2cam, camera_model, distortion, image_hw)
   return decoder(feats, camera, return_gates=return_gates)
