@@ -76,7 +76,12 @@ def test_eval_writes_json_markdown_and_pngs(checkpointed):
   md = pathlib.Path(out, 'val_T1_step0.md').read_text()
   header = md.splitlines()[2]
   assert header.startswith('| Method | IoU | mIoU | barrier |') and header.endswith('| vegetation |')
-  pngs = sorted(pathlib.Path(out, 'val_T1_step0').glob('*.png'))
+  folder = pathlib.Path(out, 'val_T1_step0')
+  pngs = sorted(folder.glob('sample_?????.png'))
   assert len(pngs) == 2
   img = cv2.imread(str(pngs[0]))
   assert img is not None and img.shape[0] > 100 and img.shape[1] > 300
+  # Per sample also the 3D view (prediction beside ground truth) and the prediction's HTML viewer.
+  assert [p.name for p in sorted(folder.glob('*_3d.*'))] == [
+      f'{p.stem}_3d.{ext}' for p in pngs for ext in ('html', 'png')]
+  assert sorted(m['files'][2:]) == sorted(str(p) for p in folder.iterdir())

@@ -33,10 +33,14 @@ def info_path(data_cfg, split) -> str:
   return os.path.join(data_cfg.root, os.path.basename(path))
 
 
+def source_class(data_cfg):
+  """The reader class of data.label_space.name's layout: `occ3d.Occ3DSource` or `surroundocc.SurroundOccSource`."""
+  return occ3d.Occ3DSource if data_cfg.label_space.name == 'occ3d' else surroundocc.SurroundOccSource
+
+
 def make_source(data_cfg, split) -> surroundocc.SurroundOccSource:
   """The reader of `split` in the layout of data.label_space.name: SurroundOcc's or Occ3D's (`occ3d.Occ3DSource`)."""
-  cls = occ3d.Occ3DSource if data_cfg.label_space.name == 'occ3d' else surroundocc.SurroundOccSource
-  return cls(
+  return source_class(data_cfg)(
     data_cfg.root, info_path(data_cfg, split), data_cfg.image_size, data_cfg.grid_size, data_cfg.label_space,
     num_frames=data_cfg.num_frames, with_labels=data_cfg.with_labels, occ_root=data_cfg.occ_root,
     skip_bad=data_cfg.skip_bad_samples, cam_names=data_cfg.cam_names, ignore_distortion=data_cfg.ignore_distortion)

@@ -21,7 +21,7 @@ from vggt_occ_jax.train import checkpoint as ckpt_lib
 from vggt_occ_jax.train import evaluate as eval_lib
 from vggt_occ_jax.train import loop
 from vggt_occ_jax.train import mesh as mesh_lib
-from vggt_occ_jax.viz import report
+from vggt_occ_jax.viz import colors, report, voxels3d
 
 
 def eval_config(cfg: Config, workdir: str | None = None, num_frames: int | None = None) -> Config:
@@ -59,9 +59,15 @@ def restore_ema(cfg, step: str = 'best', run=None):
   return graphdef, states, int(chosen), run
 
 
-def write_visualizations(graphdef, states, loader, num: int, out_dir: str, label_space, *, put_batch=None,
+def write_visualizations(graphdef, states, loader, num: int, out_dir: str, data_cfg, *, put_batch=None,
                          split: str = 'val') -> list[str]:
-  """PNG per sample for the first `num` samples of `loader` (viz.report layout); returns the paths."""
+  """For the first `num` samples of `loader`: sample_<index>.png (viz.report layout), sample_<index>_3d.png
+  (the final prediction beside the ground truth, viz.voxels3d) and sample_<index>_3d.html (the prediction's
+  3D viewer); returns the paths."""
+  label_space = data_cfg.label_space
+  names = report.mosaic_names(data_cfg)
+  palette = colors.class_colors(label_space)
+  view = dict(free=label_space.free, ignore=label_space.ignore)
   predict = eval_lib.make_predict_fn(graphdef, return_gates=True)
   put = put_batch or (lambda b: jax.tree.map(jnp.asarray, b))
   paths, pad_to = [], None
@@ -70,17 +76,30 @@ def write_visualizations(graphdef, states, loader, num: int, out_dir: str, label
     pad_to = pad_to or n  # one compiled shape, divisible over the mesh like the first batch
     padded = eval_lib.pad_batch({k: batch[k] for k in (*eval_lib.MODEL_KEYS, 'occ')}, pad_to, label_space.ignore)
     out = jax.device_get(predict(states, eval_lib.model_inputs(put(padded))))
-    for b in range(min(n, num - len(paths))):
+    for b in range(min(n, num - len(paths) // 3)):
       index = int(batch['index'][b]) if 'index' in batch else len(paths)
+      pred, gt = out['pred'][-1][b], np.asarray(batch['occ'][b])
       img = report.sample_report(
-          np.asarray(batch['images'][b]), [p[b] for p in out['pred']], np.asarray(batch['occ'][b]),
-          [g[b] for g in out.get('gates', [])], label_space, title=f'{split} sample {index}')
-      path = os.path.join(out_dir, f'sample_{index:05d}.png')
-      report.write_png(path, img)
-      paths.append(path)
-    if len(paths) >= num:
+          np.asarray(batch['images'][b]), [p[b] for p in out['pred']], gt, [g[b] for g in out.get('gates', [])],
+          label_space, camera_names=names, title=f'{split} sample {index}')
+      stem = os.path.join(out_dir, f'sample_{index:05d}')
+      report.write_png(stem + '.png', img)
+      size = voxel_size(data_cfg.pc_range, gt.shape)
+      views = [voxels3d.render_png(g, size, palette, title=t, size=480, **view)
+               for g, t in ((pred, f'prediction, {split} sample {index}'), (gt, 'ground truth'))]
+      report.write_png(stem + '_3d.png', report.side_by_side(views))
+      voxels3d.write_html(stem + '_3d.html', pred, size, palette, label_space.class_names,
+                          title=f'prediction, {split} sample {index}', **view)
+      paths += [stem + '.png', stem + '_3d.png', stem + '_3d.html']
+    if len(paths) >= 3 * num:
       break
   return paths
+
+
+def voxel_size(pc_range, grid_shape) -> np.ndarray:
+  """[3] metres per voxel of a grid of `grid_shape` over pc_range (x/y/z min, then max)."""
+  r = np.asarray(pc_range, np.float64)
+  return (r[3:] - r[:3]) / np.asarray(grid_shape, np.float64)
 
 
 def run_eval(cfg, *, split: str = 'val', step: str = 'best', visualize: int = 0, out: str | None = None,
@@ -107,5 +126,5 @@ def run_eval(cfg, *, split: str = 'val', step: str = 'best', visualize: int = 0,
   metrics['files'] = [os.path.join(out, name + ext) for ext in ('.json', '.md')]
   if visualize > 0:
     metrics['files'] += write_visualizations(graphdef, states, loader(), visualize, os.path.join(out, name),
-                                             cfg.data.label_space, put_batch=put, split=split)
+                                             cfg.data, put_batch=put, split=split)
   return metrics

@@ -1,8 +1,9 @@
-"""One PNG per evaluated sample: the six camera images, BEV predictions per scale with the fusion gates
-between them (paper Figure 4), the ground truth, and a class legend in the label space's colours.
+"""One PNG per evaluated sample: the camera images, BEV predictions per scale with the fusion gates between
+them (paper Figure 4), the ground truth, and a class legend in the label space's colours.
 
 Layout (RGB, uint8):
-  row 1-2  FRONT_LEFT  FRONT  FRONT_RIGHT / BACK_LEFT  BACK  BACK_RIGHT   (the current time's cameras)
+  row 1-2  FRONT_LEFT  FRONT  FRONT_RIGHT / BACK_LEFT  BACK  BACK_RIGHT   (the current time's cameras; another
+           rig: its cameras in order, three per row)
   row 3    pred S0 | gate L0 | pred S1 | gate L1 | pred S2 (final) | ground truth   (BEV, +y forward up)
   row 4    class legend
 """
@@ -12,6 +13,7 @@ import os
 import cv2
 import numpy as np
 
+from vggt_occ_jax.data import rig
 from vggt_occ_jax.viz import bev, colors
 from vggt_occ_jax.viz import gates as gates_viz
 
@@ -48,14 +50,26 @@ def _stack(tiles: list[np.ndarray], axis: int) -> np.ndarray:
   return np.concatenate(out, axis)
 
 
-def camera_mosaic(images: np.ndarray, width: int) -> np.ndarray:
-  """uint8 [S>=6,H,W,3] (current six cameras first) -> the 2x3 surround mosaic, `width` px wide."""
+def mosaic_names(data_cfg):
+  """The camera_names argument of `camera_mosaic` for a data config: None (the surround layout) for
+  SurroundOcc's six cameras, else the rig's camera names."""
+  names = tuple(data_cfg.cam_names)
+  return None if names == rig.CAM_NAMES else names
+
+
+def camera_mosaic(images: np.ndarray, width: int, names=None) -> np.ndarray:
+  """Camera images -> a mosaic `width` px wide. names None: uint8 [S>=6,H,W,3] (current six SurroundOcc cameras
+  first) in the 2x3 surround layout; otherwise the first len(names) images in rig order, three per row."""
+  if names is None:
+    grid, names = CAMERA_GRID, CAMERA_NAMES
+  else:
+    grid = [tuple(range(i, min(i + 3, len(names)))) for i in range(0, len(names), 3)]
   cell_w = (width - 2 * PAD) // 3
   cell_h = int(round(images.shape[1] * cell_w / images.shape[2]))
   rows = []
-  for grid_row in CAMERA_GRID:
+  for grid_row in grid:
     cells = [_titled(cv2.resize(np.asarray(images[c], np.uint8), (cell_w, cell_h), interpolation=cv2.INTER_AREA),
-                     CAMERA_NAMES[c]) for c in grid_row]
+                     names[c]) for c in grid_row]
     rows.append(_stack(cells, axis=1))
   return _stack(rows, axis=0)
 
@@ -88,16 +102,18 @@ def legend(width: int, label_space) -> np.ndarray:
   return _stack(rows, axis=0)
 
 
-def sample_report(images: np.ndarray, preds: list[np.ndarray], gt: np.ndarray,
-                  gates: list[np.ndarray] | None, label_space, *, tile: int = 160, title: str = '') -> np.ndarray:
+def sample_report(images: np.ndarray, preds: list[np.ndarray], gt: np.ndarray | None,
+                  gates: list[np.ndarray] | None, label_space, *, camera_names=None, tile: int = 160,
+                  title: str = '') -> np.ndarray:
   """The per-sample figure as uint8 RGB [H,W,3].
 
   Args:
-    images: uint8 [S,H,W,3], S = T*6, the current six cameras first (only those are drawn).
+    images: uint8 [S,H,W,3], the current time's cameras first (only those are drawn).
     preds: predicted labels per scale [X_s,Y_s,Z_s], coarse to fine (the last one is the final prediction).
-    gt: finest ground truth [X,Y,Z] in `label_space`.
+    gt: finest ground truth [X,Y,Z] in `label_space`, or None (no ground truth tile).
     gates: per fusion level the gate [X_l,Y_l,Z_l(,C)] in [0,1] (L0 = S0->S1, L1 = S1->S2), or None.
     label_space: the classes and colours (`config.LabelSpaceConfig`).
+    camera_names: the current cameras in rig order (None: SurroundOcc's six, `camera_mosaic`).
     tile: BEV tile size in px.
   """
   gates = list(gates or [])
@@ -110,13 +126,19 @@ def sample_report(images: np.ndarray, preds: list[np.ndarray], gt: np.ndarray,
       bar = gates_viz.colorbar(tile)
       bev_row.append(_titled(np.concatenate([heat, np.full((tile, 2, 3), BACKGROUND, np.uint8), bar], 1),
                              f'gate L{s} (coarse=1)'))
-  bev_row.append(_titled(bev_tile(gt, tile, label_space), 'ground truth'))
+  if gt is not None:
+    bev_row.append(_titled(bev_tile(gt, tile, label_space), 'ground truth'))
   bev_strip = _stack(bev_row, axis=1)
-  rows = [camera_mosaic(images[:len(CAMERA_NAMES)], bev_strip.shape[1]), bev_strip,
+  rows = [camera_mosaic(images, bev_strip.shape[1], camera_names), bev_strip,
           legend(bev_strip.shape[1], label_space)]
   if title:
     rows.insert(0, _titled(np.zeros((0, bev_strip.shape[1], 3), np.uint8), title))
   return np.pad(_stack(rows, axis=0), ((PAD, PAD), (PAD, PAD), (0, 0)), constant_values=BACKGROUND)
+
+
+def side_by_side(images: list[np.ndarray]) -> np.ndarray:
+  """RGB images next to each other, top-aligned, PAD px apart."""
+  return _stack(list(images), axis=1)
 
 
 def write_png(path: str, rgb: np.ndarray) -> None:

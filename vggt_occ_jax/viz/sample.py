@@ -15,13 +15,14 @@ import numpy as np
 
 import configs
 from vggt_occ_jax import cli, config
-from vggt_occ_jax.data import augment, pipeline, surroundocc
+from vggt_occ_jax.data import augment, pipeline
 from vggt_occ_jax.viz import report
 
 
-def sample_picture(sample, label_space, width=900) -> np.ndarray:
-  """RGB uint8 picture of a loader sample dict (images [S,H,W,3], optional occ [X,Y,Z]), `width` px wide."""
-  rows = [report.camera_mosaic(sample['images'], width)]
+def sample_picture(sample, label_space, width=900, camera_names=None) -> np.ndarray:
+  """RGB uint8 picture of a loader sample dict (images [S,H,W,3], optional occ [X,Y,Z]), `width` px wide;
+  camera_names as `report.camera_mosaic`'s."""
+  rows = [report.camera_mosaic(sample['images'], width, camera_names)]
   if 'occ' in sample:
     rows += [report.bev_tile(sample['occ'], min(width // 2, 400), label_space), report.legend(width, label_space)]
   gap = np.full((report.PAD, width, 3), report.BACKGROUND, np.uint8)
@@ -51,8 +52,9 @@ def main(argv=None) -> int:
     sample = source.load(args.index)
     if args.augment:
       sample = augment.random_augment(sample, np.random.default_rng(0), cfg.augment, cfg.pc_range)
-    cv2.imwrite(args.out, cv2.cvtColor(sample_picture(sample, cfg.label_space), cv2.COLOR_RGB2BGR))
-    print(f'{args.out}: sample {args.index} of {source!r}, cameras {list(surroundocc.CAM_NAMES)}')
+    picture = sample_picture(sample, cfg.label_space, camera_names=report.mosaic_names(cfg))
+    cv2.imwrite(args.out, cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
+    print(f'{args.out}: sample {args.index} of {source!r}, cameras {list(cfg.cam_names)}')
 
   return cli.run(picture, prog='vggt_occ_jax.viz.sample', verbose=args.verbosity >= 1)
 
