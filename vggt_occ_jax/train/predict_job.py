@@ -27,10 +27,12 @@ def rig_inputs(cfg, rig_path: str, images_dir: str) -> dict:
 
 
 def info_inputs(cfg, info_path: str, index: int) -> dict:
-  """Sample `index` of an info .pkl in the config's layout (SurroundOcc's or Occ3D's; images and cameras only,
-  T = 1), paths relative to data.root."""
-  source = pipeline.source_class(cfg.data)(cfg.data.root, info_path, cfg.data.image_size, cfg.data.grid_size,
-                                           cfg.data.label_space, num_frames=1, with_labels=False)
+  """Sample `index` of an info .pkl in the config's layout (SurroundOcc's or Occ3D's) and cameras (data.cam_names;
+  images and cameras only, T = 1), paths relative to data.root."""
+  data = cfg.data
+  source = pipeline.source_class(data)(data.root, info_path, data.image_size, data.grid_size, data.label_space,
+                                       num_frames=1, with_labels=False, cam_names=data.cam_names,
+                                       ignore_distortion=data.ignore_distortion)
   if not 0 <= index < len(source):
     raise UserError(f'{info_path}: --index {index} is outside its {len(source)} samples')
   sample = source.load(index)
