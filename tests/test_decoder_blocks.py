@@ -104,17 +104,15 @@ def test_dwconv_cpu_path_equals_grouped_conv():
   m = blocks.DWConv3d(5, rngs=nnx.Rngs(0))
   x = jnp.asarray(np.random.default_rng(2).normal(size=(2, 4, 3, 5, 5)), jnp.float32)
   k = m.kernel[...]
-
-  def grouped(x, k):
-    return jax.lax.conv_general_dilated(x, k, (1, 1, 1), 'SAME', dimension_numbers=('NDHWC', 'DHWIO', 'NDHWC'),
-                                        feature_group_count=5)
-
-  shifted = lambda x, k: blocks._dw_shifted_sum(x, k[:, :, :, 0])
-  # Same 27 products, different summation order.
+  grouped, shifted = (lambda x, k, impl=impl: blocks.depthwise_conv3d(x, k, impl) for impl in ('conv', 'shifted'))
+  # 'auto' on CPU is the shifted sum (the same HLO loop); against XLA's grouped convolution the same 27 fp32
+  # products are summed in another order: |x| ~ 1, |k| ~ 0.2, 27 terms -> ~1e-6 apart.
+  np.testing.assert_allclose(np.asarray(m(x)), np.asarray(shifted(x, k) + m.bias[...]), atol=1e-6)
   np.testing.assert_allclose(np.asarray(m(x)), np.asarray(grouped(x, k) + m.bias[...]), atol=1e-5)
   g1 = jax.grad(lambda x, k: jnp.sum(jnp.sin(shifted(x, k))), (0, 1))(x, k)
   g2 = jax.grad(lambda x, k: jnp.sum(jnp.sin(grouped(x, k))), (0, 1))(x, k)
   for a, b in zip(g1, g2):
+    # dk sums 120 products per tap: fp32 reordering ~1e-5.
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-4)
 
 
@@ -169,7 +167,8 @@ def test_chunked_cross_block_equals_unchunked():
   x = jnp.asarray(rng.normal(size=(1, *grid, 8)), jnp.float32)
 
   def run(chunk, query_chunk):
-    pada = config.PadaConfig(num_heads=2, num_points=2, stage1=True, stage2=True, stage3=True, query_chunk=query_chunk)
+    pada = config.PadaConfig(num_heads=2, num_points=2, stage1=True, stage2=True, stage3=True, query_chunk=query_chunk,
+                             sigma_min='closed_form')
     block = blocks.CrossBlock(8, num_levels=1, pada=pada, ffn_ratio=2.0, chunk=chunk, rngs=nnx.Rngs(0))
     loss = lambda m, x: jnp.sum(jnp.sin(m(x, ref, feats, cam)))
     return nnx.jit(nnx.value_and_grad(loss, argnums=(0, 1)))(block, x)

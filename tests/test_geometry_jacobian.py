@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.test_util import check_grads
 
 from vggt_occ_jax.geometry import cameras, jacobian
 
@@ -72,6 +73,17 @@ def test_sigma_min_closed_form_vs_svd():
   np.testing.assert_allclose(out32[well], svd32[well], rtol=1e-6)
   # Any f32 route loses ~eps * cond from rounding J itself; the closed form stays within that bound everywhere.
   assert np.all(np.abs(out32 - ref) <= 1e-6 * cond * ref)
+
+
+def test_sigma_min_gradients_closed_form_vs_svd():
+  """model.head.pada.sigma_min 'closed_form' and 'svd': equal gradients, both equal to finite differences."""
+  rng = np.random.default_rng(4)
+  with jax.enable_x64(True):
+    jac = jnp.asarray(rng.normal(size=(64, 2, 3)))  # distinct singular values (a.s.): both are smooth there
+    for fn in (jacobian.sigma_min, jacobian.sigma_min_svd):
+      check_grads(fn, (jac,), order=1, modes=('rev',), atol=1e-6, rtol=1e-6)  # float64 central differences
+    grad = lambda fn: jax.grad(lambda j: jnp.sum(jnp.sin(fn(j))))(jac)
+    np.testing.assert_allclose(grad(jacobian.sigma_min), grad(jacobian.sigma_min_svd), rtol=1e-9, atol=1e-12)
 
 
 def test_sigma_min_degenerate_and_gradients_finite():

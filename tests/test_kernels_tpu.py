@@ -10,7 +10,9 @@ import pytest
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from vggt_occ_jax.models.occ import blocks, pada
 from vggt_occ_jax.models.vggt import attention as attn
+from vggt_occ_jax.ops import sampling
 
 
 @pytest.fixture(scope='module')
@@ -51,3 +53,33 @@ def test_shard_spec():
   assert attn._shard_spec(mesh, (8, 16, 256, 64)) == P(('data', 'fsdp'))
   assert attn._shard_spec(mesh, (1, 16, 256, 64)) == P(None, ('data', 'fsdp'))
   assert attn._shard_spec(mesh, (2, 6, 256, 64)) == P()
+
+
+def _one_chip(devices, *shapes):
+  sharding = jax.sharding.SingleDeviceSharding(devices[0])
+  return [jax.ShapeDtypeStruct(s, jnp.float32, sharding=sharding) for s in shapes]
+
+
+@pytest.mark.parametrize('channels,op', [(128, 'stablehlo.convolution'), (8, 'stablehlo.while')])
+def test_dwconv_auto_on_tpu(devices, channels, op):
+  # 128 channels fill the lanes: XLA's grouped convolution; fewer: the shifted sums' tap loop (ops/backend.py).
+  x, k = _one_chip(devices, (1, 4, 4, 2, channels), (3, 3, 3, 1, channels))
+  fwd_bwd = jax.grad(lambda x, k: jnp.sum(blocks.depthwise_conv3d(x, k)), (0, 1))
+  assert op in jax.jit(fwd_bwd).lower(x, k).as_text()
+  _compile(fwd_bwd, x, k)
+
+
+def test_sampling_auto_on_tpu_is_one_window_gather(devices):
+  shapes = ((4, 6), (2, 3))
+  value, loc, w = _one_chip(devices, (2, 30, 2, 8), (2, 5, 2, 2, 3, 2), (2, 5, 2, 2, 3))
+  fwd_bwd = jax.grad(lambda v, l, a: jnp.sum(sampling.ms_deform_sample(v, shapes, l, a)), (0, 1, 2))
+  hlo = jax.jit(fwd_bwd).lower(value, loc, w).as_text()
+  assert 'slice_sizes = array<i64: 1, 2, 2, 1, 8>' in hlo  # a 2x2 patch of one head per index (per sample)
+  _compile(fwd_bwd, value, loc, w)
+
+
+@pytest.mark.parametrize('name', ['closed_form', 'svd'])
+def test_sigma_min_compiles_for_tpu(devices, name):
+  (jac,) = _one_chip(devices, (4, 5, 2, 3))
+  _compile(pada.SIGMA_MIN[name], jac)
+  _compile(jax.grad(lambda j: jnp.sum(pada.SIGMA_MIN[name](j))), jac)

@@ -38,10 +38,11 @@ def _rig(dtype=jnp.float32, yaws=YAWS, fisheye=False):
   return PinholeCamera(ks, ext, HW)
 
 
-def _layer(stages, dtype=jnp.float32, seed=0):
+def _layer(stages, dtype=jnp.float32, seed=0, sigma_min='closed_form'):
   """A layer whose every parameter is perturbed away from its (partly zero) init."""
   layer = PADA(C, num_heads=HEADS, num_levels=LEVELS, num_points=POINTS, stage1=stages[0], stage2=stages[1],
-               stage3=stages[2], query_chunk=None, policy=Policy(dtype, dtype), rngs=nnx.Rngs(seed))
+               stage3=stages[2], query_chunk=None, sigma_min=sigma_min, policy=Policy(dtype, dtype),
+               rngs=nnx.Rngs(seed))
   graphdef, params, rest = nnx.split(layer, nnx.Param, ...)
   rng = np.random.default_rng(seed + 1)
   params = jax.tree.map(lambda p: jnp.asarray(np.asarray(p) + 0.1 * rng.normal(size=p.shape), p.dtype), params)
@@ -103,8 +104,9 @@ def _pinhole_sigma_min_np(cam, points):
   return np.stack(out)
 
 
-def test_stage2_bias_is_s_log_sigma_min():
-  layer = _layer((True, True, False))
+@pytest.mark.parametrize('sigma_min', ['closed_form', 'svd'])
+def test_stage2_bias_is_s_log_sigma_min(sigma_min):
+  layer = _layer((True, True, False), sigma_min=sigma_min)
   query, ref, _ = _inputs()
   cam = _rig()
   bias, points = _bias(layer, query, ref, cam)

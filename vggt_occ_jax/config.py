@@ -172,8 +172,13 @@ class PadaConfig:
   stage2: bool  # Jacobian-biased attention
   stage3: bool  # view-quality gate
   query_chunk: int | None  # queries (the batch's) per lax.map chunk; None: all at once
+  sigma_min: str  # stage 2's smaller singular value of J: 'closed_form' | 'svd' (geometry/jacobian.py)
+
+  def __post_init__(self):
+    _choice('config.model.head.pada.sigma_min', self.sigma_min, SIGMA_MIN)
 
 
+SIGMA_MIN = ('closed_form', 'svd')
 BLOCKS = ('cross', 'conv')
 FUSIONS = ('none', 'add', 'scalar', 'channel', 'channel_dw', 'unet')
 

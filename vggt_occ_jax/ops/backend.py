@@ -23,6 +23,23 @@ CPU times are the benchmarks' medians on 2 cores.
   kernel. float64 (tests only; TPUs have none) takes the chunked loop.
   GPU: cuDNN's fused attention for fp16 / bf16 (what it supports), the chunked loop for fp32.
   CPU: the chunked loop (bench/attention.py: ~5x the reference's speed at 3486 tokens, bf16).
+
+- depthwise 3x3x3 conv (models/occ/blocks.py), bench/backend_kernels.py, fp32, temp MiB forward / fwd+bwd:
+
+    | volume | XLA grouped conv | 27 shifted multiply-adds |
+    |---|---|---|
+    | [1, 200, 200, 16, 64] (finest scale) | 1238 / 1238 | 1103 / 791 |
+    | [1, 100, 100, 8, 256] (S1) | 0 / 0 | 163 / 163 |
+
+  TPU: the grouped convolution when the channels fill the 128 lanes, else the shifted sums (64 channels:
+  the convolution's layout copies cost 1.6x the shifted form's fwd+bwd temp). GPU: the grouped convolution
+  (cuDNN). CPU: the shifted sums: XLA:CPU runs grouped 3D convolutions ~100x slower than a dense op of the same
+  FLOPs.
+
+- deformable sampling (ops/sampling.py), bench/backend_kernels.py, one paper PA-DA query chunk (6 cameras x 5000
+  queries x 4 heads x 4 levels x 4 points, 64 channels per head, fp32), temp MiB forward / fwd+bwd:
+  'taps' (4 row gathers per sample) 1876 / 2513, 'window' (one 2x2 window gather per sample) 931 / 1396.
+  TPU: 'window' (a quarter of the gather indices, half the memory). CPU and GPU: 'taps' (CPU time below).
 """
 
 import functools
@@ -32,6 +49,7 @@ import jax
 import jax.numpy as jnp
 
 PLATFORMS = ('cpu', 'tpu', 'gpu')
+TPU_LANES = 128  # a TPU vector register's minor dimension
 
 
 def attention_impl(platform: str, dtype) -> str:
@@ -63,3 +81,16 @@ def dispatch(choose: Callable[[str], str], impls: Mapping[str, Callable], *args)
   if _has_gpu():
     branches['cuda'] = branches['rocm'] = impls[choose('gpu')]
   return jax.lax.platform_dependent(*args, **branches)
+
+
+def dwconv_impl(platform: str, channels: int) -> str:
+  """models/occ/blocks.py's depthwise 3x3x3 convolution of ``channels`` channels: 'shifted' (27 shifted
+  multiply-adds, hand-written VJP) | 'conv' (XLA's grouped convolution)."""
+  if platform == 'tpu':
+    return 'conv' if channels % TPU_LANES == 0 else 'shifted'
+  return 'shifted' if platform == 'cpu' else 'conv'
+
+
+def sampling_impl(platform: str) -> str:
+  """ops/sampling.py's deformable sampling: 'taps' (4 row gathers per sample) | 'window' (one 2x2 gather)."""
+  return 'window' if platform == 'tpu' else 'taps'

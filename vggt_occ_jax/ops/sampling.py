@@ -1,17 +1,21 @@
-"""Bilinear gather sampling with ``grid_sample`` semantics and mmcv-layout multi-scale deformable sampling.
+"""Multi-scale deformable sampling in mmcv's layout, with bilinear ``grid_sample`` semantics.
 
 Semantics (= ``F.grid_sample(mode='bilinear', padding_mode='zeros', align_corners=False)`` on grid = 2 loc - 1,
 = mmcv's MSDA kernel): a location (x, y) in [0, 1] (normalised by the map's W, H) sits at pixel
 (x W - 0.5, y H - 0.5), pixel centres at integer + 0.5 of the [0, 1] range; each of the 4 neighbouring taps
 contributes its bilinear weight if it lies inside the map, else zero.
 
-Implementation: every sample becomes 4 (row index, weight) taps into the flattened value; a scan over samples
-gathers their rows and accumulates the weighted sum. No one-hot matrices, no [samples, channels] tensor: memory
-is linear in the number of samples (indices and weights) plus the output. Derivatives with
-respect to value (a scatter-add), locations (through the bilinear weights) and weights come from autodiff.
-The gathers are vmapped over the batch (rows index one sample's map), so a batch-sharded value and its
-samples stay on their device under SPMD (a gather from a flattened [B * rows] table would be computed
-against the whole batch and all-reduced).
+Two formulations (``impl``; 'auto' picks per platform, ops/backend.py):
+- ``'taps'``: every sample becomes 4 (row index, weight) taps into the flattened value of all levels; a scan over
+  samples gathers their 4 rows each and accumulates the weighted sum.
+- ``'window'``: per level, the map is zero-padded by one pixel and each sample's 2x2 corner patch is one gather
+  with a [2, 2, 1, dh] window (all four corners in one index, the TPU-friendly form scenic's deformable DETR gets
+  by stacking corners; a window needs no 4x corner table); a scan over the level's points accumulates.
+Both: no one-hot matrices, no [samples, channels] tensor (each step's gather is rematerialised in the backward):
+memory is linear in the number of samples plus the output. Derivatives with respect to value (a scatter-add),
+locations (through the bilinear weights) and weights come from autodiff. The gathers are vmapped over the batch
+(indices address one sample's map), so a batch-sharded value and its samples stay on their device under SPMD
+(a gather from a flattened [B * rows] table would be computed against the whole batch and all-reduced).
 """
 
 from collections.abc import Sequence
@@ -19,12 +23,14 @@ from collections.abc import Sequence
 import jax
 import jax.numpy as jnp
 
+from vggt_occ_jax.ops import backend
 
-def _bilinear_taps(locations: jax.Array, height, width) -> tuple[jax.Array, jax.Array]:
+
+def _bilinear_corners(locations: jax.Array, height, width) -> tuple[jax.Array, jax.Array, jax.Array]:
   """locations [..., 2] (x, y) in [0, 1]; height, width broadcastable to [...].
 
-  Returns (index [..., 4] int32 into the row-major (h, w) map, weight [..., 4]); outside taps get weight 0
-  and a clamped (in-range) index.
+  Returns (x0, y0) int32 [...], the top-left tap, and weight [..., 4] of the taps (y0, x0), (y0, x0 + 1),
+  (y0 + 1, x0), (y0 + 1, x0 + 1); taps outside the map get weight 0.
   """
   x = locations[..., 0] * width - 0.5
   y = locations[..., 1] * height - 0.5
@@ -34,15 +40,23 @@ def _bilinear_taps(locations: jax.Array, height, width) -> tuple[jax.Array, jax.
   x0, y0 = jnp.floor(x), jnp.floor(y)
   fx, fy = x - x0, y - y0
   x0, y0 = x0.astype(jnp.int32), y0.astype(jnp.int32)
-  indices, weights = [], []
+  weights = []
   for dy in (0, 1):
     for dx in (0, 1):
       xi, yi = x0 + dx, y0 + dy
       inside = (xi >= 0) & (xi < width) & (yi >= 0) & (yi < height)
       w = (fx if dx else 1 - fx) * (fy if dy else 1 - fy)
       weights.append(jnp.where(inside, w, jnp.zeros_like(w)))
-      indices.append(jnp.clip(yi, 0, height - 1) * width + jnp.clip(xi, 0, width - 1))
-  return jnp.stack(indices, -1), jnp.stack(weights, -1)
+  return x0, y0, jnp.stack(weights, -1)
+
+
+def _bilinear_taps(locations: jax.Array, height, width) -> tuple[jax.Array, jax.Array]:
+  """-> (index [..., 4] int32 into the row-major (h, w) map, weight [..., 4]) of _bilinear_corners' taps;
+  outside taps get weight 0 and a clamped (in-range) index."""
+  x0, y0, weights = _bilinear_corners(locations, height, width)
+  indices = [jnp.clip(y0 + dy, 0, height - 1) * width + jnp.clip(x0 + dx, 0, width - 1)
+             for dy in (0, 1) for dx in (0, 1)]
+  return jnp.stack(indices, -1), weights
 
 
 def _gather_weighted(table: jax.Array, rows: jax.Array, weights: jax.Array, taps_per_step: int = 4) -> jax.Array:
@@ -71,26 +85,17 @@ def _gather_weighted(table: jax.Array, rows: jax.Array, weights: jax.Array, taps
   return out.astype(table.dtype)
 
 
-def bilinear_sample(image: jax.Array, locations: jax.Array) -> jax.Array:
-  """image [B, H, W, C], locations [B, ..., 2] (x, y) in [0, 1] -> [B, ..., C] (grid_sample semantics)."""
-  b, h, w, c = image.shape
-  index, weight = _bilinear_taps(locations, h, w)
-  return jax.vmap(_gather_weighted)(image.reshape(b, h * w, c), index, weight)
-
-
-def ms_deform_sample(value: jax.Array, spatial_shapes: Sequence[tuple[int, int]], locations: jax.Array,
-                     weights: jax.Array) -> jax.Array:
-  """Multi-scale deformable sampling in mmcv's layout (``multi_scale_deformable_attn_pytorch``).
-
-  value [B, sum_l H_l W_l, heads, dh] (levels concatenated, each row-major (h, w)); spatial_shapes static
-  ((H_l, W_l), ...); locations [B, Q, heads, L, P, 2] (x, y) in [0, 1]; weights [B, Q, heads, L, P].
-  Returns [B, Q, heads * dh] (head-major channels).
-  """
-  b, s, heads, dh = value.shape
+def _check(value, spatial_shapes, locations) -> tuple[tuple[int, int], ...]:
   shapes = tuple((int(h), int(w)) for h, w in spatial_shapes)
-  num_levels = len(shapes)
-  if locations.shape[3] != num_levels or sum(h * w for h, w in shapes) != s:
+  if locations.shape[3] != len(shapes) or sum(h * w for h, w in shapes) != value.shape[1]:
     raise ValueError(f'spatial_shapes {shapes} do not match value {value.shape} / locations {locations.shape}')
+  return shapes
+
+
+def _sample_taps(value, shapes, locations, weights):
+  """'taps' (module docstring): value [B, S, heads, dh], locations [B, Q, heads, L, P, 2] -> [B, Q, heads * dh]."""
+  b, s, heads, dh = value.shape
+  num_levels = len(shapes)
   starts, offset = [], 0
   for h, w in shapes:
     starts.append(offset)
@@ -106,3 +111,61 @@ def ms_deform_sample(value: jax.Array, spatial_shapes: Sequence[tuple[int, int]]
   rows = index.reshape(b, q, heads, -1) * heads + head  # into one sample's [S * heads, dh]
   out = jax.vmap(_gather_weighted)(value.reshape(b, s * heads, dh), rows, tap_weight.reshape(b, q, heads, -1))
   return out.reshape(b, q, heads * dh)
+
+
+def _window_gather(padded: jax.Array, y: jax.Array, x: jax.Array) -> jax.Array:
+  """padded [H + 2, W + 2, heads, dh], y, x int32 [Q, heads] (padded coordinates of the top-left tap)
+  -> [Q, heads, 2, 2, dh]: each (query, head)'s 2x2 patch of its own head, one gather."""
+  heads, dh = padded.shape[2:]
+  head = jnp.broadcast_to(jnp.arange(heads, dtype=jnp.int32), y.shape)
+  dims = jax.lax.GatherDimensionNumbers(offset_dims=(2, 3, 4), collapsed_slice_dims=(2,),
+                                        start_index_map=(0, 1, 2))
+  return jax.lax.gather(padded, jnp.stack([y, x, head], -1), dims, (2, 2, 1, dh),
+                        mode=jax.lax.GatherScatterMode.PROMISE_IN_BOUNDS)  # in range by construction
+
+
+def _sample_window(value, shapes, locations, weights):
+  """'window' (module docstring): value [B, S, heads, dh], locations [B, Q, heads, L, P, 2] -> [B, Q, heads * dh]."""
+  b, _, heads, dh = value.shape
+  q = locations.shape[1]
+  acc = jnp.promote_types(jnp.promote_types(value.dtype, weights.dtype), jnp.float32)
+  out, offset = jnp.zeros((b, q, heads, dh), acc), 0
+  for lvl, (h, w) in enumerate(shapes):
+    padded = jnp.pad(value[:, offset:offset + h * w].reshape(b, h, w, heads, dh),
+                     ((0, 0), (1, 1), (1, 1), (0, 0), (0, 0)))
+    offset += h * w
+    x0, y0, tap_weight = _bilinear_corners(locations[:, :, :, lvl], h, w)  # [B, Q, heads, P], [..., 4]
+    # Taps outside the map have weight 0, so the corner may be clamped to where the padded patch exists.
+    xs, ys = jnp.clip(x0, -1, w - 1) + 1, jnp.clip(y0, -1, h - 1) + 1
+    tap_weight = tap_weight * weights[:, :, :, lvl, :, None].astype(tap_weight.dtype)
+
+    @jax.checkpoint
+    def contribution(padded, ys, xs, tw):  # one point of every (query, head): [B, Q, heads, dh]
+      patch = jax.vmap(_window_gather)(padded, ys, xs).astype(acc)  # [B, Q, heads, 2, 2, dh]
+      return jnp.einsum('bqhk,bqhkd->bqhd', tw.astype(acc), patch.reshape(*patch.shape[:3], 4, dh))
+
+    def body(total, xs_, padded=padded, contribution=contribution):
+      return total + contribution(padded, *xs_), None
+
+    point_major = lambda a: jnp.moveaxis(a, 3, 0)  # [B, Q, heads, P, ...] -> [P, B, Q, heads, ...]
+    out, _ = jax.lax.scan(body, out, (point_major(ys), point_major(xs), point_major(tap_weight)))
+  return out.astype(value.dtype).reshape(b, q, heads * dh)
+
+
+SAMPLERS = {'taps': _sample_taps, 'window': _sample_window}
+
+
+def ms_deform_sample(value: jax.Array, spatial_shapes: Sequence[tuple[int, int]], locations: jax.Array,
+                     weights: jax.Array, impl: str = 'auto') -> jax.Array:
+  """Multi-scale deformable sampling in mmcv's layout (``multi_scale_deformable_attn_pytorch``).
+
+  value [B, sum_l H_l W_l, heads, dh] (levels concatenated, each row-major (h, w)); spatial_shapes static
+  ((H_l, W_l), ...); locations [B, Q, heads, L, P, 2] (x, y) in [0, 1]; weights [B, Q, heads, L, P].
+  Returns [B, Q, heads * dh] (head-major channels) in value's dtype, accumulated in float32 or wider.
+  impl: 'taps' | 'window' | 'auto' (per platform, ops/backend.py).
+  """
+  shapes = _check(value, spatial_shapes, locations)
+  fns = {name: (lambda v, l, a, fn=fn: fn(v, shapes, l, a)) for name, fn in SAMPLERS.items()}
+  if impl == 'auto':
+    return backend.dispatch(backend.sampling_impl, fns, value, locations, weights)
+  return fns[impl](value, locations, weights)

@@ -16,6 +16,7 @@ accumulation; LayerNorm, GELU and the residual (voxel feature) stream in the flo
 """
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 
 import jax
@@ -27,8 +28,10 @@ from vggt_occ_jax.config import PadaConfig
 from vggt_occ_jax.models import linear as linear_lib
 from vggt_occ_jax.models.occ.pada import PADA
 from vggt_occ_jax.models.precision import Policy
+from vggt_occ_jax.ops import backend
 
-# 'auto': shifted sums on CPU, lax grouped conv elsewhere; 'conv' / 'shifted' force one (benchmarks).
+# 'auto': per the platform the model is lowered for and the channels (ops/backend.py: shifted sums on CPU and on
+# TPU below 128 channels, XLA's grouped convolution otherwise); 'conv' / 'shifted' force one (benchmarks, tests).
 DW_IMPL = 'auto'
 
 
@@ -80,12 +83,33 @@ def _dw_bwd(res, g):
 _dw_shifted_sum.defvjp(_dw_fwd, _dw_bwd)
 
 
+def _dw_conv(x: jax.Array, kernel: jax.Array, out_dtype) -> jax.Array:
+  """XLA's grouped convolution: x [B,X,Y,Z,C], kernel [3,3,3,1,C] ('SAME', zero padding), accumulated in and
+  returned as out_dtype."""
+  return jax.lax.conv_general_dilated(x, kernel, (1, 1, 1), 'SAME', dimension_numbers=('NDHWC', 'DHWIO', 'NDHWC'),
+                                      feature_group_count=x.shape[-1], preferred_element_type=out_dtype)
+
+
+DW_IMPLS = {'conv': _dw_conv,
+            'shifted': lambda x, kernel, out_dtype: _dw_shifted_sum(x, kernel[:, :, :, 0]).astype(out_dtype)}
+
+
+def depthwise_conv3d(x: jax.Array, kernel: jax.Array, impl: str = 'auto', out_dtype=None) -> jax.Array:
+  """Depthwise 3x3x3 'SAME' correlation (no bias): x [B,X,Y,Z,C], kernel [3,3,3,1,C] -> [B,X,Y,Z,C] in out_dtype
+  (default x's; the shifted sums accumulate in x's dtype, the convolution in out_dtype)."""
+  fns = {name: functools.partial(fn, out_dtype=out_dtype or x.dtype) for name, fn in DW_IMPLS.items()}
+  if impl == 'auto':
+    return backend.dispatch(lambda platform: backend.dwconv_impl(platform, x.shape[-1]), fns, x, kernel)
+  return fns[impl](x, kernel)
+
+
 class DWConv3d(nnx.Module):
   """Depthwise 3x3x3 convolution (groups = channels), zero 'SAME' padding, with bias, on [B,X,Y,Z,C].
 
   Parameters as ``nnx.Conv(C, C, (3,3,3), feature_group_count=C)`` (kernel [3,3,3,1,C], bias [C]). XLA:CPU
   runs grouped 3D convolutions very slowly (~100x a dense op of the same FLOPs), so on CPU the op is 27
-  shifted multiply-adds with a hand-written VJP (only x is kept); elsewhere ``lax.conv``.
+  shifted multiply-adds with a hand-written VJP (only x is kept); elsewhere mostly ``lax.conv`` (``DW_IMPL``,
+  ops/backend.py).
   """
 
   def __init__(self, dim: int, *, policy: Policy = Policy(), rngs: nnx.Rngs):
@@ -98,11 +122,7 @@ class DWConv3d(nnx.Module):
     """-> [B,X,Y,Z,C] in the compute dtype."""
     cast = self.policy.cast
     x, k = cast(x), cast(self.kernel[...])
-    if DW_IMPL == 'shifted' or (DW_IMPL == 'auto' and jax.default_backend() == 'cpu'):
-      y = _dw_shifted_sum(x, k[:, :, :, 0])
-    else:
-      y = jax.lax.conv_general_dilated(x, k, (1, 1, 1), 'SAME', dimension_numbers=('NDHWC', 'DHWIO', 'NDHWC'),
-                                       feature_group_count=x.shape[-1], preferred_element_type=self.policy.float_dtype)
+    y = depthwise_conv3d(x, k, DW_IMPL, self.policy.float_dtype)
     return cast(y + cast(self.bias[...]))
 
 

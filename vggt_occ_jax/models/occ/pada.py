@@ -31,7 +31,7 @@ import numpy as np
 from flax import nnx
 
 from vggt_occ_jax.geometry.cameras import DEPTH_EPS
-from vggt_occ_jax.geometry.jacobian import projection_jacobian, sigma_min
+from vggt_occ_jax.geometry.jacobian import projection_jacobian, sigma_min, sigma_min_svd
 from vggt_occ_jax.models import linear as linear_lib
 from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.ops.sampling import ms_deform_sample
@@ -39,6 +39,7 @@ from vggt_occ_jax.ops.sampling import ms_deform_sample
 SIGMA_EPS = 1e-5  # epsilon inside log(sigma_min + eps)
 JACOBIAN_SCALE = 1000.0  # stage 3 embeds flatten(J) * 1000
 _MASKED_LOGIT = -1e9  # finite "minus infinity": fully masked rows stay NaN-free
+SIGMA_MIN = {'closed_form': sigma_min, 'svd': sigma_min_svd}  # config.model.head.pada.sigma_min
 
 
 def _mlp(dims: Sequence[int], *, norm: bool, act, policy: Policy, rngs, last_init=None) -> nnx.Sequential:
@@ -78,20 +79,24 @@ def _constant(values: np.ndarray):
 class PADA(nnx.Module):
   """PA-DA cross-attention layer (includes value / output projections and the residual, as SurroundOcc's SCA).
 
-  Args: dim C; num_heads, num_levels L, num_points P; stage1..3 switches; offset_init_radius: metres between
+  Args: dim C; num_heads, num_levels L, num_points P; stage1..3 switches; sigma_min: stage 2's smaller
+  singular value, 'closed_form' | 'svd' (SIGMA_MIN); offset_init_radius: metres between
   consecutive stage-1 initial points of a head; query_chunk: default chunk size in queries of the whole batch
   (each chunk holds query_chunk // B queries of every sample, as ``head.mlp_chunk`` counts the batch's voxels;
   None = all queries at once).
   """
 
   def __init__(self, dim: int, *, num_heads: int, num_levels: int, num_points: int, stage1: bool, stage2: bool,
-               stage3: bool, query_chunk: int | None, offset_init_radius: float = 0.5, policy: Policy = Policy(),
-               rngs: nnx.Rngs):
+               stage3: bool, query_chunk: int | None, sigma_min: str, offset_init_radius: float = 0.5,
+               policy: Policy = Policy(), rngs: nnx.Rngs):
     if dim % num_heads:
       raise ValueError(f'dim {dim} not divisible by num_heads {num_heads}')
     self.dim, self.num_heads, self.num_levels, self.num_points = dim, num_heads, num_levels, num_points
     self.stage1, self.stage2, self.stage3 = stage1, stage2, stage3
     self.query_chunk, self.policy = query_chunk, policy
+    if sigma_min not in SIGMA_MIN:
+      raise ValueError(f'sigma_min {sigma_min!r} is not one of {tuple(SIGMA_MIN)}')
+    self.sigma_min = sigma_min
     hlp = num_heads * num_levels * num_points
     dense = functools.partial(linear_lib.Linear, policy=policy, rngs=rngs)
     xavier = nnx.initializers.xavier_uniform()
@@ -126,7 +131,7 @@ class PADA(nnx.Module):
     camera batch [B, N] -> [B, N, Q, heads|1, L|1, P|1] in the points' dtype.
     """
     pts = jax.lax.stop_gradient(points)[:, None]
-    sig = jax.lax.stop_gradient(sigma_min(projection_jacobian(camera, pts)))
+    sig = jax.lax.stop_gradient(SIGMA_MIN[self.sigma_min](projection_jacobian(camera, pts)))
     scale = self.bias_scale[...].astype(sig.dtype)[:, :, None]
     return scale * jnp.log(sig + SIGMA_EPS)
 
