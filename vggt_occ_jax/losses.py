@@ -33,8 +33,18 @@ def _safe_div(num, den, ok):
 
 
 def _flatten(logits, labels):
+  """Class-major: logits [..., C] -> [C, N] float32 (N = voxels, the long axis minor), labels -> [N] int32.
+
+  On TPU an array's two minor dims are stored in (8, 128) tiles: [N, 17] (or [.., Z=16, 17]) float32 would
+  take 128 / 17 = 7.5x its size in HBM, [17, N] 24 / 17. Every loss reduces over N or over the class axis 0.
+  """
   c = logits.shape[-1]
-  return logits.reshape(-1, c).astype(jnp.float32), labels.reshape(-1).astype(jnp.int32)
+  return logits.reshape(-1, c).astype(jnp.float32).T, labels.reshape(-1).astype(jnp.int32)
+
+
+def _one_hot(y, c):
+  """[N] labels -> [C, N] bool, all False for a label outside 0..C-1 (ignore)."""
+  return y[None, :] == jnp.arange(c, dtype=y.dtype)[:, None]
 
 
 def cross_entropy(logits, labels, *, class_weights=None, label_smoothing=0.0, ignore_index=IGNORE):
@@ -44,16 +54,17 @@ def cross_entropy(logits, labels, *, class_weights=None, label_smoothing=0.0, ig
   non-ignored voxels (so a global scale of the weights does not matter).
   """
   x, y = _flatten(logits, labels)
-  c = x.shape[-1]
+  c = x.shape[0]
   valid = y != ignore_index
-  yc = jnp.where(valid, y, 0)
-  logp = jax.nn.log_softmax(x, axis=-1)
+  hot = _one_hot(jnp.where(valid, y, 0), c)
+  logp = jax.nn.log_softmax(x, axis=0)
   w = jnp.ones((c,), jnp.float32) if class_weights is None else jnp.asarray(class_weights, jnp.float32)
-  wy = jnp.where(valid, w[yc], 0.0)
-  nll = -jnp.take_along_axis(logp, yc[:, None], axis=-1)[:, 0]
+  # One-hot selections (a single non-zero term per voxel: exact) instead of gathers along the class axis.
+  wy = jnp.where(valid, jnp.sum(jnp.where(hot, w[:, None], 0.0), axis=0), 0.0)
+  nll = -jnp.sum(jnp.where(hot, logp, 0.0), axis=0)
   per = (1.0 - label_smoothing) * wy * nll
   if label_smoothing:
-    smooth = -(logp * w).sum(-1) * (label_smoothing / c)
+    smooth = -(logp * w[:, None]).sum(0) * (label_smoothing / c)
     per = per + jnp.where(valid, smooth, 0.0)
   den = wy.sum()
   return _safe_div(per.sum(), den, den > 0)
@@ -62,18 +73,18 @@ def cross_entropy(logits, labels, *, class_weights=None, label_smoothing=0.0, ig
 def sem_scal_loss(logits, labels, *, ignore_index=IGNORE):
   """SurroundOcc ``sem_scal_loss`` (MonoScene): per present class -log P - log R - log S, mean over them."""
   x, y = _flatten(logits, labels)
-  c = x.shape[-1]
-  valid = (y != ignore_index).astype(jnp.float32)[:, None]
-  p = jax.nn.softmax(x, axis=-1) * valid
-  t = jax.nn.one_hot(y, c, dtype=jnp.float32) * valid  # 255 -> all-zero row
-  n_t = t.sum(0)
-  n_not = (valid * (1.0 - t)).sum(0)
-  sum_p = p.sum(0)
-  inter = (p * t).sum(0)
+  c = x.shape[0]
+  valid = (y != ignore_index).astype(jnp.float32)[None, :]
+  p = jax.nn.softmax(x, axis=0) * valid
+  t = _one_hot(y, c).astype(jnp.float32) * valid  # 255 -> all-zero column
+  n_t = t.sum(1)
+  n_not = (valid * (1.0 - t)).sum(1)
+  sum_p = p.sum(1)
+  inter = (p * t).sum(1)
   present = n_t > 0
   prec = _safe_div(inter, sum_p, present & (sum_p > 0))
   rec = _safe_div(inter, n_t, present)
-  spec = _safe_div((valid * (1.0 - p) * (1.0 - t)).sum(0), n_not, present & (n_not > 0))
+  spec = _safe_div((valid * (1.0 - p) * (1.0 - t)).sum(1), n_not, present & (n_not > 0))
   loss_c = (jnp.where(present & (sum_p > 0), _bce_one(jnp.where(present & (sum_p > 0), prec, 1.0)), 0.0)
             + jnp.where(present, _bce_one(jnp.where(present, rec, 1.0)), 0.0)
             + jnp.where(present & (n_not > 0), _bce_one(jnp.where(present & (n_not > 0), spec, 1.0)), 0.0))
@@ -85,7 +96,7 @@ def geo_scal_loss(logits, labels, *, ignore_index=IGNORE, free: int = 0):
   """SurroundOcc ``geo_scal_loss(semantic=True)``: occupied = 1 - softmax[..., free]; -log P - log R - log S."""
   x, y = _flatten(logits, labels)
   valid = (y != ignore_index).astype(jnp.float32)
-  empty = jax.nn.softmax(x, axis=-1)[:, free]
+  empty = jax.nn.softmax(x, axis=0)[free]
   occ = (1.0 - empty) * valid
   n = (y != free).astype(jnp.float32) * valid
   n_occ, n_free = n.sum(), (valid * (1.0 - n)).sum()
@@ -128,6 +139,21 @@ def _lovasz_grad(fg_sorted):
   return jnp.concatenate([jac[..., :1], jac[..., 1:] - jac[..., :-1]], -1)
 
 
+def _lovasz_weights(key, fg):
+  """Each element's weight in the Lovasz extension, in the original order: [C, N] -> [C, N].
+
+  = ``_lovasz_grad`` of fg sorted by descending key (stable: as ``jnp.argsort(-key)``), moved back to where
+  each element came from, so that sum(err * weights) is Berman's sum(err_sorted * lovasz_grad(fg_sorted)),
+  with the same gradient d/d err. Two sorts carry fg and the positions along (the second, keyed by the
+  positions, is the inverse permutation): no gathers or scatters with [C, N, 2] indices, and err's
+  gradient is element-wise.
+  """
+  pos = jax.lax.broadcasted_iota(jnp.int32, key.shape, key.ndim - 1)
+  _, fg_s, perm = jax.lax.sort((-key, fg, pos), dimension=key.ndim - 1, num_keys=1, is_stable=True)
+  _, weights = jax.lax.sort((perm, _lovasz_grad(fg_s)), dimension=key.ndim - 1, num_keys=1)
+  return weights
+
+
 def lovasz_softmax(logits, labels, *, classes='present', ignore=IGNORE, from_probs=False, groups: int = 1):
   """Lovasz-softmax (Berman; GaussianFormer's 5-D variant), per_image=False, on softmax(logits).
 
@@ -147,20 +173,16 @@ def lovasz_softmax(logits, labels, *, classes='present', ignore=IGNORE, from_pro
     one = lambda l, y: lovasz_softmax(l, y, classes=classes, ignore=ignore, from_probs=from_probs)
     return jnp.mean(jax.vmap(one)(split(logits), split(labels)))
   x, y = _flatten(logits, labels)
-  c = x.shape[-1]
-  p = x if from_probs else jax.nn.softmax(x, axis=-1)
+  c = x.shape[0]
+  p = x if from_probs else jax.nn.softmax(x, axis=0)
   ignore = (ignore,) if isinstance(ignore, int) else tuple(ignore)
   valid = jnp.ones_like(y, dtype=bool)
   for v in ignore:
     valid &= y != v
-  fg = (y[None, :] == jnp.arange(c)[:, None]) & valid[None, :]  # [C, N]
-  fg = fg.astype(jnp.float32)
-  err = jnp.abs(fg - p.T) * valid[None, :]
+  fg = (_one_hot(y, c) & valid[None, :]).astype(jnp.float32)  # [C, N]
+  err = jnp.abs(fg - p) * valid[None, :]
   key = jnp.where(valid[None, :], jax.lax.stop_gradient(err), -1.0)
-  perm = jnp.argsort(-key, axis=-1)
-  err_s = jnp.take_along_axis(err, perm, -1)
-  fg_s = jnp.take_along_axis(fg, perm, -1)
-  loss_c = (err_s * jax.lax.stop_gradient(_lovasz_grad(fg_s))).sum(-1)
+  loss_c = (err * jax.lax.stop_gradient(_lovasz_weights(key, fg))).sum(-1)
   if classes == 'all':
     return loss_c.mean()
   if classes != 'present':
