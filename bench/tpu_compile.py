@@ -50,6 +50,7 @@ def parse():
   p.add_argument('--mfu', type=float, default=0.35, help='assumed model FLOP utilisation for the projections')
   p.add_argument('--dump', default=None, help='XLA dump folder (HLO, buffer assignment, memory usage report)')
   p.add_argument('--no_flops', action='store_true', help='skip the jaxpr FLOP count')
+  p.add_argument('--no_compile', action='store_true', help='trace only: FLOPs and projections, no memory')
   return p.parse_args()
 
 
@@ -95,26 +96,26 @@ def main():
   job = (aot.train_job(cfg, devices) if args.what == 'train' else aot.infer_job(cfg, devices, per_device))
   t0 = time.perf_counter()
   traced = job.trace()
-  lowered = traced.lower()
-  lower_s = time.perf_counter() - t0
-  t0 = time.perf_counter()
-  options = {'xla_dump_to': args.dump} if args.dump else None
-  compiled = lowered.compile(compiler_options=options)
-  compile_s = time.perf_counter() - t0
-  mem = aot.memory(compiled)
   n = len(devices)
-  cost = compiled.cost_analysis()
-  cost = cost[0] if isinstance(cost, (list, tuple)) else cost
   samples = cfg.data.batch_size
   result = dict(
       bench='tpu_compile', platform=args.platform, topology=args.topology if args.platform == 'tpu' else None,
       device_kind=devices[0].device_kind, chips=n, what=args.what, config=CONFIGS[args.config],
       mesh=dict(job.mesh.shape), frames=args.frames, per_device=per_device, accum_steps=cfg.train.accum_steps,
       samples_per_step=samples, image_size=list(cfg.data.image_size), grid_size=list(cfg.data.grid_size),
-      dtype=cfg.model.dtype, lovasz_groups=cfg.train.lovasz_groups, overrides=args.set,
-      per_chip_bytes=mem, per_chip_gib={k: round(v / 2**30, 3) for k, v in mem.items()},
-      lower_s=round(lower_s, 1), compile_s=round(compile_s, 1),
-      xla_cost_analysis_flops_per_chip=float(cost['flops']) if cost and 'flops' in cost else None)
+      dtype=cfg.model.dtype, lovasz_groups=cfg.train.lovasz_groups, overrides=args.set)
+  if not args.no_compile:
+    lowered = traced.lower()
+    result['lower_s'] = round(time.perf_counter() - t0, 1)
+    t0 = time.perf_counter()
+    options = {'xla_dump_to': args.dump} if args.dump else None
+    compiled = lowered.compile(compiler_options=options)
+    result['compile_s'] = round(time.perf_counter() - t0, 1)
+    mem = aot.memory(compiled)
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    result.update(per_chip_bytes=mem, per_chip_gib={k: round(v / 2**30, 3) for k, v in mem.items()},
+                  xla_cost_analysis_flops_per_chip=float(cost['flops']) if cost and 'flops' in cost else None)
   count = lambda tree: int(sum(np.prod(x.shape) for x in jax.tree.leaves(tree)))
   result.update(trainable_params=count(job.run.state.params), frozen_params=count(job.run.frozen))
   if not args.no_flops:
