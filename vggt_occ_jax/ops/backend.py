@@ -39,7 +39,8 @@ CPU times are the benchmarks' medians on 2 cores.
 - deformable sampling (ops/sampling.py), bench/backend_kernels.py, one paper PA-DA query chunk (6 cameras x 5000
   queries x 4 heads x 4 levels x 4 points, 64 channels per head, fp32), temp MiB forward / fwd+bwd:
   'taps' (4 row gathers per sample) 1876 / 2513, 'window' (one 2x2 window gather per sample) 931 / 1396.
-  TPU: 'window' (a quarter of the gather indices, half the memory). CPU and GPU: 'taps' (CPU time below).
+  TPU: 'window' (a quarter of the gather indices, half the memory). CPU: 'window' too, the same chunk in one run
+  on 2 cores (load 13-14): forward 1.66 s vs 1.94 s, fwd+bwd 2.85 s vs 3.77 s. GPU: 'taps' (not measured).
 """
 
 import functools
@@ -93,4 +94,4 @@ def dwconv_impl(platform: str, channels: int) -> str:
 
 def sampling_impl(platform: str) -> str:
   """ops/sampling.py's deformable sampling: 'taps' (4 row gathers per sample) | 'window' (one 2x2 gather)."""
-  return 'window' if platform == 'tpu' else 'taps'
+  return 'taps' if platform == 'gpu' else 'window'
