@@ -50,7 +50,7 @@ def _setup(queries, dtype_name, stages=(True, True, True), chunk=None):
   query = jax.random.normal(key, (1, queries, 256), dtype)
   feats = [jax.random.normal(jax.random.fold_in(key, i), (1, 6, h, w, 256), dtype) for i, (h, w) in enumerate(LEVELS)]
   layer = PADA(256, num_heads=4, num_levels=4, num_points=4, stage1=stages[0], stage2=stages[1], stage3=stages[2],
-               query_chunk=chunk, sigma_min='closed_form', policy=Policy(dtype), rngs=nnx.Rngs(0))
+               query_chunk=chunk, sigma_min='closed_form', detach_geometry=True, policy=Policy(dtype), rngs=nnx.Rngs(0))
   graphdef, params = nnx.split(layer)
   return graphdef, params, query, ref, feats, cam
 

@@ -108,6 +108,9 @@ def get_config() -> ml_collections.ConfigDict:
   # Stage 2's sigma_min(J): 'closed_form' (geometry/jacobian.py, from the 2x2 Gram matrix) or 'svd'
   # (jnp.linalg.svd, the design card's); equal values and gradients (tests), the closed form is elementwise.
   head.pada.sigma_min = 'closed_form'
+  # Stage 2's bias and stage 3's gate see the projection Jacobian as a constant (True, the paper); False lets
+  # gradients flow through it to the points (python -m vggt_occ_jax.gradcheck checks both).
+  head.pada.detach_geometry = True
   # Memory switches (README, "Memory"): PA-DA runs at most this many queries at a time, and every per-voxel part
   # (block MLPs, PatchSplit, fusion norm, heads) in slabs of at most mlp_chunk voxels; both count the batch's.
   head.pada.query_chunk = 5000

@@ -168,7 +168,7 @@ def test_chunked_cross_block_equals_unchunked():
 
   def run(chunk, query_chunk):
     pada = config.PadaConfig(num_heads=2, num_points=2, stage1=True, stage2=True, stage3=True, query_chunk=query_chunk,
-                             sigma_min='closed_form')
+                             sigma_min='closed_form', detach_geometry=True)
     block = blocks.CrossBlock(8, num_levels=1, pada=pada, ffn_ratio=2.0, chunk=chunk, rngs=nnx.Rngs(0))
     loss = lambda m, x: jnp.sum(jnp.sin(m(x, ref, feats, cam)))
     return nnx.jit(nnx.value_and_grad(loss, argnums=(0, 1)))(block, x)

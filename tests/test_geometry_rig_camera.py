@@ -93,7 +93,8 @@ def test_fisheye_rows_match_opencv_float64():
 
 def _layer(dtype, stages=(True, True, True), seed=0):
   layer = PADA(C, num_heads=HEADS, num_levels=LEVELS, num_points=POINTS, stage1=stages[0], stage2=stages[1],
-               stage3=stages[2], query_chunk=None, sigma_min='closed_form', policy=Policy(dtype, dtype),
+               stage3=stages[2], query_chunk=None, sigma_min='closed_form',
+               detach_geometry=True, policy=Policy(dtype, dtype),
                rngs=nnx.Rngs(seed))
   graphdef, params, rest = nnx.split(layer, nnx.Param, ...)
   rng = np.random.default_rng(seed + 1)

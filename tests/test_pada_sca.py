@@ -18,7 +18,8 @@ def _setup(path, dtype=jnp.float32):
   d = np.load(path)
   c, heads, points, levels = (int(d[k]) for k in ('embed_dims', 'num_heads', 'num_points', 'num_levels'))
   layer = PADA(c, num_heads=heads, num_levels=levels, num_points=points, stage1=False, stage2=False, stage3=False,
-               query_chunk=None, sigma_min='closed_form', policy=Policy(dtype, dtype), rngs=nnx.Rngs(0))
+               query_chunk=None, sigma_min='closed_form',
+               detach_geometry=True, policy=Policy(dtype, dtype), rngs=nnx.Rngs(0))
   load_surroundocc_sca(layer, {k[len('param__'):]: d[k] for k in d if k.startswith('param__')})
   h_img, w_img = (int(x) for x in d['img_shape_hw'])
   # lidar2img as a pinhole camera with K = I: the exact fp path of SurroundOcc's point_sampling.

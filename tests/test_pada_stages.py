@@ -41,7 +41,8 @@ def _rig(dtype=jnp.float32, yaws=YAWS, fisheye=False):
 def _layer(stages, dtype=jnp.float32, seed=0, sigma_min='closed_form'):
   """A layer whose every parameter is perturbed away from its (partly zero) init."""
   layer = PADA(C, num_heads=HEADS, num_levels=LEVELS, num_points=POINTS, stage1=stages[0], stage2=stages[1],
-               stage3=stages[2], query_chunk=None, sigma_min=sigma_min, policy=Policy(dtype, dtype),
+               stage3=stages[2], query_chunk=None, sigma_min=sigma_min,
+               detach_geometry=True, policy=Policy(dtype, dtype),
                rngs=nnx.Rngs(seed))
   graphdef, params, rest = nnx.split(layer, nnx.Param, ...)
   rng = np.random.default_rng(seed + 1)

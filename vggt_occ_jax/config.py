@@ -173,6 +173,7 @@ class PadaConfig:
   stage3: bool  # view-quality gate
   query_chunk: int | None  # queries (the batch's) per lax.map chunk; None: all at once
   sigma_min: str  # stage 2's smaller singular value of J: 'closed_form' | 'svd' (geometry/jacobian.py)
+  detach_geometry: bool  # stage 2/3 see J as a constant (the paper); False: gradients flow through J
 
   def __post_init__(self):
     _choice('config.model.head.pada.sigma_min', self.sigma_min, SIGMA_MIN)

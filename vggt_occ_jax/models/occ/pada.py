@@ -8,9 +8,11 @@ D = 1 anchor): ``output_proj(mean over the cameras that see p_ref of MSDA_n) + q
   is projected into every camera and these are the sampling locations. Samples behind a camera get no
   attention (masked before the softmax). Off: 2D offsets (divided by the level's W, H) around the projected
   reference point.
-* stage2: attention logits + s_{h,l} log(sigma_min(J) + 1e-5), with J the (detached) projection Jacobian in
-  normalised image coordinates at the shifted 3D point (at p_ref when stage 1 is off, since 2D offsets have no
-  3D point), s_{h,l} init 0.1; softmax over levels x points per (camera, head).
+* stage2: attention logits + s_{h,l} log(sigma_min(J) + 1e-5), with J the projection Jacobian in normalised
+  image coordinates at the shifted 3D point (at p_ref when stage 1 is off, since 2D offsets have no 3D point),
+  s_{h,l} init 0.1; softmax over levels x points per (camera, head).
+* ``detach_geometry`` (the paper: True): stage 2's points and sigma_min and stage 3's J take no gradient;
+  False: gradients flow through the projection Jacobian to the points (python -m vggt_occ_jax.gradcheck).
 * stage3: gamma_n = sigmoid(MLP_gate([f || MLP_geo(1000 flatten(J_n at p_ref))])) per camera and channel;
   output = sum_n m_n gamma_n v_n / sum_n m_n gamma_n over the cameras that see p_ref. Computed as a masked
   softmax of log(gamma_n) over cameras (the same ratio, without a denominator that can vanish); a query seen
@@ -80,15 +82,16 @@ class PADA(nnx.Module):
   """PA-DA cross-attention layer (includes value / output projections and the residual, as SurroundOcc's SCA).
 
   Args: dim C; num_heads, num_levels L, num_points P; stage1..3 switches; sigma_min: stage 2's smaller
-  singular value, 'closed_form' | 'svd' (SIGMA_MIN); offset_init_radius: metres between
+  singular value, 'closed_form' | 'svd' (SIGMA_MIN); detach_geometry: stage 2's bias and stage 3's gate take
+  no gradient through the geometry (points, J; the paper) or, False, do; offset_init_radius: metres between
   consecutive stage-1 initial points of a head; query_chunk: default chunk size in queries of the whole batch
   (each chunk holds query_chunk // B queries of every sample, as ``head.mlp_chunk`` counts the batch's voxels;
   None = all queries at once).
   """
 
   def __init__(self, dim: int, *, num_heads: int, num_levels: int, num_points: int, stage1: bool, stage2: bool,
-               stage3: bool, query_chunk: int | None, sigma_min: str, offset_init_radius: float = 0.5,
-               policy: Policy = Policy(), rngs: nnx.Rngs):
+               stage3: bool, query_chunk: int | None, sigma_min: str, detach_geometry: bool,
+               offset_init_radius: float = 0.5, policy: Policy = Policy(), rngs: nnx.Rngs):
     if dim % num_heads:
       raise ValueError(f'dim {dim} not divisible by num_heads {num_heads}')
     self.dim, self.num_heads, self.num_levels, self.num_points = dim, num_heads, num_levels, num_points
@@ -96,7 +99,7 @@ class PADA(nnx.Module):
     self.query_chunk, self.policy = query_chunk, policy
     if sigma_min not in SIGMA_MIN:
       raise ValueError(f'sigma_min {sigma_min!r} is not one of {tuple(SIGMA_MIN)}')
-    self.sigma_min = sigma_min
+    self.sigma_min, self.detach_geometry = sigma_min, detach_geometry
     hlp = num_heads * num_levels * num_points
     dense = functools.partial(linear_lib.Linear, policy=policy, rngs=rngs)
     xavier = nnx.initializers.xavier_uniform()
@@ -124,21 +127,25 @@ class PADA(nnx.Module):
     off = self.offset_mlp(query).reshape(b, q, self.num_heads, self.num_levels, self.num_points, 3)
     return ref_points[:, :, None, None, None, :] + off.astype(ref_points.dtype)
 
+  def _geometry(self, x: jax.Array) -> jax.Array:
+    """x without gradient when detach_geometry (the paper), else x."""
+    return jax.lax.stop_gradient(x) if self.detach_geometry else x
+
   def stage2_bias(self, points: jax.Array, camera) -> jax.Array:
-    """s_{h,l} log(sigma_min(J at points) + 1e-5), no gradient to the points.
+    """s_{h,l} log(sigma_min(J at points) + 1e-5), no gradient to the points unless not detach_geometry.
 
     points [B, Q, heads, L, P, 3] (shifted points) or [B, Q, 1, 1, 1, 3] (p_ref) in the LiDAR frame,
     camera batch [B, N] -> [B, N, Q, heads|1, L|1, P|1] in the points' dtype.
     """
-    pts = jax.lax.stop_gradient(points)[:, None]
-    sig = jax.lax.stop_gradient(SIGMA_MIN[self.sigma_min](projection_jacobian(camera, pts)))
+    pts = self._geometry(points)[:, None]
+    sig = self._geometry(SIGMA_MIN[self.sigma_min](projection_jacobian(camera, pts)))
     scale = self.bias_scale[...].astype(sig.dtype)[:, :, None]
     return scale * jnp.log(sig + SIGMA_EPS)
 
   def _gates(self, query: jax.Array, jac_ref: jax.Array, seen: jax.Array) -> jax.Array:
-    """Stage 3 gate logits [B, N, Q, C] from f [B, Q, C] and the detached J at p_ref [B, N, Q, 2, 3]."""
+    """Stage 3 gate logits [B, N, Q, C] from f [B, Q, C] and J at p_ref [B, N, Q, 2, 3] (detached or not)."""
     b, n, q = seen.shape
-    jac = jnp.where(seen[..., None, None], jax.lax.stop_gradient(jac_ref), 0)  # unseen cameras: J := 0
+    jac = jnp.where(seen[..., None, None], self._geometry(jac_ref), 0)  # unseen cameras: J := 0
     cast = self.policy.cast
     mm = lambda a, w: jnp.matmul(cast(a), cast(w), preferred_element_type=self.policy.float_dtype)
     geo_hidden = jac.reshape(b, n, q, 6) * JACOBIAN_SCALE
