@@ -9,6 +9,7 @@ from flax import nnx
 from jax.test_util import check_grads
 
 from vggt_occ_jax.geometry import cameras, jacobian
+from vggt_occ_jax.gradcheck import perturb_params
 from vggt_occ_jax.models.occ.pada import PADA
 from vggt_occ_jax.models.precision import Policy
 
@@ -96,10 +97,7 @@ def _layer(dtype, stages=(True, True, True), seed=0):
                stage3=stages[2], query_chunk=None, sigma_min='closed_form',
                detach_geometry=True, policy=Policy(dtype, dtype),
                rngs=nnx.Rngs(seed))
-  graphdef, params, rest = nnx.split(layer, nnx.Param, ...)
-  rng = np.random.default_rng(seed + 1)
-  params = jax.tree.map(lambda p: jnp.asarray(np.asarray(p) + 0.1 * rng.normal(size=p.shape), p.dtype), params)
-  return nnx.merge(graphdef, params, rest)
+  return perturb_params(layer, seed + 1)
 
 
 def _inputs(dtype, q=10, seed=2):

@@ -11,6 +11,7 @@ from jax.test_util import check_grads
 
 from vggt_occ_jax.geometry.cameras import FisheyeCamera, PinholeCamera
 from vggt_occ_jax.geometry.jacobian import projection_jacobian
+from vggt_occ_jax.gradcheck import perturb_params
 from vggt_occ_jax.models.occ.pada import PADA, SIGMA_EPS
 from vggt_occ_jax.models.precision import Policy
 
@@ -44,10 +45,7 @@ def _layer(stages, dtype=jnp.float32, seed=0, sigma_min='closed_form'):
                stage3=stages[2], query_chunk=None, sigma_min=sigma_min,
                detach_geometry=True, policy=Policy(dtype, dtype),
                rngs=nnx.Rngs(seed))
-  graphdef, params, rest = nnx.split(layer, nnx.Param, ...)
-  rng = np.random.default_rng(seed + 1)
-  params = jax.tree.map(lambda p: jnp.asarray(np.asarray(p) + 0.1 * rng.normal(size=p.shape), p.dtype), params)
-  return nnx.merge(graphdef, params, rest)
+  return perturb_params(layer, seed + 1)
 
 
 @nnx.jit

@@ -103,9 +103,14 @@ def build_layer(detach_geometry: bool, seed: int) -> PADA:
   layer = PADA(C, num_heads=HEADS, num_levels=len(SHAPES), num_points=POINTS, stage1=True, stage2=True,
                stage3=True, query_chunk=None, sigma_min='closed_form', detach_geometry=detach_geometry,
                policy=Policy(jnp.float64, jnp.float64), rngs=nnx.Rngs(seed))
-  graphdef, params, rest = nnx.split(layer, nnx.Param, ...)
-  rng = np.random.default_rng(seed + 1)
-  params = jax.tree.map(lambda p: jnp.asarray(np.asarray(p) + 0.1 * rng.normal(size=p.shape), p.dtype), params)
+  return perturb_params(layer, seed + 1)
+
+
+def perturb_params(module: nnx.Module, seed: int, scale: float = 0.1) -> nnx.Module:
+  """A copy of ``module`` with every nnx.Param moved by N(0, scale) draws of numpy seed ``seed``."""
+  graphdef, params, rest = nnx.split(module, nnx.Param, ...)
+  rng = np.random.default_rng(seed)
+  params = jax.tree.map(lambda p: jnp.asarray(np.asarray(p) + scale * rng.normal(size=p.shape), p.dtype), params)
   return nnx.merge(graphdef, params, rest)
 
 
