@@ -21,18 +21,23 @@ def clean(tmp_path_factory):
   return cfg
 
 
-@pytest.fixture
-def broken(clean, tmp_path):
-  """A fresh copy of the clean dataset (kind 'surroundocc': read as a real root) and its infos."""
+def copy_dataset(cfg, tmp_path, kind):
+  """A fresh copy of the dataset ``cfg`` under ``tmp_path`` read as a real root of ``kind``, and its train infos."""
   root = tmp_path / 'root'
-  shutil.copytree(clean.root, root)
-  cfg = dataclasses.replace(clean, root=str(root), kind='surroundocc')
+  shutil.copytree(cfg.root, root)
+  cfg = dataclasses.replace(cfg, root=str(root), kind=kind)
   with open(pipeline.info_path(cfg, 'train'), 'rb') as f:
     data = pickle.load(f)
   return cfg, data
 
 
-def _write_infos(cfg, data):
+@pytest.fixture
+def broken(clean, tmp_path):
+  """A fresh copy of the clean dataset (kind 'surroundocc': read as a real root) and its infos."""
+  return copy_dataset(clean, tmp_path, 'surroundocc')
+
+
+def write_infos(cfg, data):
   with open(pipeline.info_path(cfg, 'train'), 'wb') as f:
     pickle.dump(data, f)
 
@@ -64,20 +69,20 @@ def _set_npy(arr):
 def _cam(key, value, cam='CAM_BACK'):
   def edit(cfg, data):
     data['infos'][1]['cams'][cam][key] = value
-    _write_infos(cfg, data)
+    write_infos(cfg, data)
   return edit
 
 
 def _fisheye(dist):
   def edit(cfg, data):
     data['infos'][1]['cams']['CAM_BACK'].update(camera_model='fisheye', distortion=dist)
-    _write_infos(cfg, data)
+    write_infos(cfg, data)
   return edit
 
 
 def _drop_cam(cfg, data):
   del data['infos'][1]['cams']['CAM_BACK_LEFT']
-  _write_infos(cfg, data)
+  write_infos(cfg, data)
 
 
 def _image(how):

@@ -3,12 +3,12 @@ that reader, and bad labels.npz files (an error naming the sample and the file).
 
 import dataclasses
 import os
-import pickle
 import shutil
 
 import numpy as np
 import pytest
 from conftest import find, fixture_params
+from test_data_errors import copy_dataset, write_infos
 
 from configs import synthetic_occ3d
 from vggt_occ_jax import config
@@ -120,12 +120,7 @@ def test_march_equals_a_ray_by_ray_loop():
 
 @pytest.fixture
 def broken(dataset, tmp_path):
-  root = tmp_path / 'root'
-  shutil.copytree(dataset.root, root)
-  cfg = dataclasses.replace(dataset, root=str(root), kind='occ3d')
-  with open(pipeline.info_path(cfg, 'train'), 'rb') as f:
-    data = pickle.load(f)
-  return cfg, data
+  return copy_dataset(dataset, tmp_path, 'occ3d')
 
 
 def _labels_path(cfg, data):
@@ -156,8 +151,7 @@ def _set(index, value):
 
 def _no_gt_path(cfg, data):
   del data['infos'][1]['occ_gt_path']
-  with open(pipeline.info_path(cfg, 'train'), 'wb') as f:
-    pickle.dump(data, f)
+  write_infos(cfg, data)
 
 
 CASES = {
