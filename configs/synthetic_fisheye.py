@@ -20,4 +20,8 @@ def get_config() -> ml_collections.ConfigDict:
   config.data.root = 'data/synthetic_fisheye'
   config.data.synthetic.rig = 'fisheye4'
   config.model.num_cameras = 4
+  # 900 steps (the pinhole default's 600 plus what four cameras instead of six save): ~13.5 min on 2 quiet
+  # cores, data generation and validation included (README).
+  config.train.steps = 900
+  config.train.eval_every = 900
   return config

@@ -41,6 +41,12 @@ CPU times are the benchmarks' medians on 2 cores.
   'taps' (4 row gathers per sample) 1876 / 2513, 'window' (one 2x2 window gather per sample) 931 / 1396.
   TPU: 'window' (a quarter of the gather indices, half the memory). CPU: 'window' too, the same chunk in one run
   on 2 cores (load 13-14): forward 1.66 s vs 1.94 s, fwd+bwd 2.85 s vs 3.77 s. GPU: 'taps' (not measured).
+
+- one block's row of a bf16 weight stack inside the encoder's scan (models/vggt/layers.py): XLA:CPU runs a bf16
+  dynamic-slice in float32, converting the whole stack to a float32 copy hoisted out of the scan, so on CPU the
+  row is sliced as its uint16 bit pattern ('bits'). On TPU the bitcasts of the closed-over stack made the
+  compiler keep a uint16 copy of every frozen stack (six 192 MiB copies at VGGT-1B's bf16 encoder, paper train
+  step), so TPU and GPU slice the bf16 stack directly ('plain').
 """
 
 import functools
@@ -90,6 +96,11 @@ def dwconv_impl(platform: str, channels: int) -> str:
   if platform == 'tpu':
     return 'conv' if channels % TPU_LANES == 0 else 'shifted'
   return 'shifted' if platform == 'cpu' else 'conv'
+
+
+def stack_slice_impl(platform: str) -> str:
+  """models/vggt/layers.py's row of a bf16 stack: 'bits' (slice the uint16 pattern) | 'plain'."""
+  return 'bits' if platform == 'cpu' else 'plain'
 
 
 def sampling_impl(platform: str) -> str:

@@ -20,6 +20,7 @@ from vggt_occ_jax.models import linear as linear_lib
 from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.models.vggt import attention as attention_lib
 from vggt_occ_jax.models.vggt import rope as rope_lib
+from vggt_occ_jax.ops import backend
 
 # torch's nn.Linear default init (kaiming_uniform(a=sqrt(5)): U(+-1/sqrt(fan_in))); used by aggregator blocks.
 TORCH_LINEAR_INIT = nnx.initializers.variance_scaling(1.0 / 3.0, 'fan_in', 'uniform')
@@ -127,13 +128,20 @@ def unstack(blocks: nnx.Module, remat: bool):
   return (jax.checkpoint(apply, prevent_cse=False) if remat else apply), params
 
 
-def _index(a: jax.Array, i) -> jax.Array:
-  if a.dtype == jnp.bfloat16:
-    # XLA:CPU runs a bf16 dynamic-slice in float32, converting the whole stack first (a float32 copy of every
-    # bf16 weight, hoisted out of the scan); slicing the 16-bit pattern keeps it a plain copy of one row.
-    bits = jax.lax.dynamic_index_in_dim(jax.lax.bitcast_convert_type(a, jnp.uint16), i, keepdims=False)
-    return jax.lax.bitcast_convert_type(bits, jnp.bfloat16)
+def _index_plain(a: jax.Array, i) -> jax.Array:
   return jax.lax.dynamic_index_in_dim(a, i, keepdims=False)
+
+
+def _index_bits(a: jax.Array, i) -> jax.Array:
+  """Row i of a bf16 stack, sliced as its 16-bit pattern (ops/backend.py: stack_slice_impl)."""
+  bits = jax.lax.dynamic_index_in_dim(jax.lax.bitcast_convert_type(a, jnp.uint16), i, keepdims=False)
+  return jax.lax.bitcast_convert_type(bits, jnp.bfloat16)
+
+
+def _index(a: jax.Array, i) -> jax.Array:
+  if a.dtype != jnp.bfloat16:
+    return _index_plain(a, i)
+  return backend.dispatch(backend.stack_slice_impl, {'plain': _index_plain, 'bits': _index_bits}, a, i)
 
 
 def row(params, i):
