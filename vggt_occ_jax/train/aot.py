@@ -25,12 +25,18 @@ from vggt_occ_jax.train import mesh as mesh_lib
 
 MEMORY_FIELDS = ('argument_size_in_bytes', 'output_size_in_bytes', 'alias_size_in_bytes', 'temp_size_in_bytes',
                  'generated_code_size_in_bytes', 'peak_memory_in_bytes')
+MEGACORE = ('v4', 'v5p')  # chip kinds whose two TensorCores form one device
 
 
 def topology_devices(topology: str, platform: str = 'tpu') -> list:
-  """The devices of a named topology ('v5e:2x4', 'v6e:2x4', 'v4:2x2x1', 'v5p:2x2x1', ...), for compiling only."""
+  """The devices of a named topology ('v5e:2x4', 'v6e:2x4', 'v4:2x2x1', 'v5p:2x2x1', ...), for compiling only.
+
+  v4 and v5p chips have two TensorCores run as one device ('megacore', as on their TPU VMs); without it the
+  topology lists one device per core, which jax.make_mesh refuses for these chips.
+  """
   from jax.experimental import topologies
-  return list(topologies.get_topology_desc(topology, platform).devices)
+  kwargs = dict(chip_config_name='megacore') if topology.split(':')[0] in MEGACORE else {}
+  return list(topologies.get_topology_desc(topology, platform, **kwargs).devices)
 
 
 @dataclasses.dataclass
