@@ -45,8 +45,8 @@ CPU times are the benchmarks' medians on 2 cores.
 - one block's row of a bf16 weight stack inside the encoder's scan (models/vggt/layers.py): XLA:CPU runs a bf16
   dynamic-slice in float32, converting the whole stack to a float32 copy hoisted out of the scan, so on CPU the
   row is sliced as its uint16 bit pattern ('bits'). On TPU the bitcasts of the closed-over stack made the
-  compiler keep a uint16 copy of every frozen stack (six 192 MiB copies at VGGT-1B's bf16 encoder, paper train
-  step), so TPU and GPU slice the bf16 stack directly ('plain').
+  compiler keep uint16 copies of the frozen stacks, so TPU and GPU slice the bf16 stack directly ('plain'):
+  bench/tpu_compile.py --what infer (paper config, v5e:2x4, one sample per chip) temp 2.17 -> 1.45 GiB.
 """
 
 import functools
