@@ -1,6 +1,6 @@
 """Where the encoder's bf16 time goes on CPU: single ops of one aggregator block, JAX against torch, one core each.
 
-The bench config's block (vggt_reference.md section 10: 3486 tokens in global attention, width 384, 6 heads,
+The block of bench/encoder.py's 'bench' config (3486 tokens in global attention, width 384, 6 heads,
 MLP 1536) split into its costly ops, each timed alone on one pinned core (torch with 1 thread; XLA:CPU's
 thunks run on that core too), bf16 as the two precision paths run them:
 - ``fc1``: [3486, 384] x [384, 1536], bf16 operands, float32 accumulation, bf16 result (JAX: dot_general with
