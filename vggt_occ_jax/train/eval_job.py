@@ -70,14 +70,14 @@ def write_visualizations(graphdef, states, loader, num: int, out_dir: str, data_
   view = dict(free=label_space.free, ignore=label_space.ignore)
   predict = eval_lib.make_predict_fn(graphdef, return_gates=True)
   put = put_batch or (lambda b: jax.tree.map(jnp.asarray, b))
-  paths, pad_to = [], None
+  paths, written, pad_to = [], 0, None
   for batch in loader:
     n = int(batch['occ'].shape[0])
     pad_to = pad_to or n  # one compiled shape, divisible over the mesh like the first batch
     padded = eval_lib.pad_batch({k: batch[k] for k in (*eval_lib.MODEL_KEYS, 'occ')}, pad_to, label_space.ignore)
     out = jax.device_get(predict(states, eval_lib.model_inputs(put(padded))))
-    for b in range(min(n, num - len(paths) // 3)):
-      index = int(batch['index'][b]) if 'index' in batch else len(paths)
+    for b in range(min(n, num - written)):
+      index = int(batch['index'][b]) if 'index' in batch else written
       pred, gt = out['pred'][-1][b], np.asarray(batch['occ'][b])
       img = report.sample_report(
           np.asarray(batch['images'][b]), [p[b] for p in out['pred']], gt, [g[b] for g in out.get('gates', [])],
@@ -91,7 +91,8 @@ def write_visualizations(graphdef, states, loader, num: int, out_dir: str, data_
       voxels3d.write_html(stem + '_3d.html', pred, size, palette, label_space.class_names,
                           title=f'prediction, {split} sample {index}', **view)
       paths += [stem + '.png', stem + '_3d.png', stem + '_3d.html']
-    if len(paths) >= 3 * num:
+      written += 1
+    if written >= num:
       break
   return paths
 
