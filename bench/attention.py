@@ -85,11 +85,11 @@ def pallas_flash(q, k, v):
 def tpu_memory(topology: str) -> dict:
   import jax
   import jax.numpy as jnp
-  from jax.experimental import topologies
 
   from vggt_occ_jax.models.vggt import attention as attn
+  from vggt_occ_jax.train import aot
 
-  device = topologies.get_topology_desc(topology, 'tpu').devices[0]
+  device = aot.topology_devices(topology)[0]
   impls = {'xla_dpa': lambda q, k, v: jax.nn.dot_product_attention(q, k, v), 'pallas_flash': pallas_flash,
            'splash': attn.attention_splash, 'chunked': attn.attention_chunked, 'auto': attn.attention}
   grads = lambda f: jax.grad(lambda q, k, v: jnp.sum(f(q, k, v).astype(jnp.float32)), (0, 1, 2))

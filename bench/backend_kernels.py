@@ -33,8 +33,7 @@ def cases():
   """name -> (impls {name: fn}, tpu shapes, cpu shapes); shapes are lists of (shape, dtype)."""
   import jax.numpy as jnp
 
-  from vggt_occ_jax.geometry import jacobian
-  from vggt_occ_jax.models.occ import blocks
+  from vggt_occ_jax.models.occ import blocks, pada
   from vggt_occ_jax.ops import sampling
 
   f32 = jnp.float32
@@ -43,14 +42,13 @@ def cases():
           for name in ('taps', 'window', 'auto')}
   s = sum(h * w for h, w in LEVELS)
   chunk = [((6, s, 4, 64), f32), ((6, 5000, 4, 4, 4, 2), f32), ((6, 5000, 4, 4, 4), f32)]
-  sig = {'closed_form': jacobian.sigma_min, 'svd': jacobian.sigma_min_svd}
   jac = [((6, 500, 4, 4, 4, 2, 3), f32)]
   return {
       'dwconv_S2': (dw, [((1, 200, 200, 16, 64), f32), ((3, 3, 3, 1, 64), f32)],
                     [((1, 50, 50, 8, 64), f32), ((3, 3, 3, 1, 64), f32)]),
       'dwconv_S1': (dw, [((1, 100, 100, 8, 256), f32), ((3, 3, 3, 1, 256), f32)], None),
       'sampling': (msda, chunk, chunk),
-      'sigma_min': (sig, jac, jac),
+      'sigma_min': (pada.SIGMA_MIN, jac, jac),
   }
 
 
@@ -62,9 +60,10 @@ def _modes(fn, n):
 
 def tpu_memory(topology: str, only) -> dict:
   import jax
-  from jax.experimental import topologies
 
-  device = topologies.get_topology_desc(topology, 'tpu').devices[0]
+  from vggt_occ_jax.train import aot
+
+  device = aot.topology_devices(topology)[0]
   sharding = jax.sharding.SingleDeviceSharding(device)
   out = {}
   for case, (impls, shapes, _) in cases().items():

@@ -13,12 +13,12 @@ from jax.sharding import PartitionSpec as P
 from vggt_occ_jax.models.occ import blocks, pada
 from vggt_occ_jax.models.vggt import attention as attn
 from vggt_occ_jax.ops import sampling
+from vggt_occ_jax.train import aot
 
 
 @pytest.fixture(scope='module')
 def devices():
-  from jax.experimental import topologies
-  return list(topologies.get_topology_desc('v5e:2x2', 'tpu').devices)
+  return aot.topology_devices('v5e:2x2')
 
 
 def _compile(fn, *specs):

@@ -10,7 +10,6 @@ import argparse
 import dataclasses
 import sys
 
-import cv2
 import numpy as np
 
 import configs
@@ -52,8 +51,7 @@ def main(argv=None) -> int:
     sample = source.load(args.index)
     if args.augment:
       sample = augment.random_augment(sample, np.random.default_rng(0), cfg.augment, cfg.pc_range)
-    picture = sample_picture(sample, cfg.label_space, camera_names=report.mosaic_names(cfg))
-    cv2.imwrite(args.out, cv2.cvtColor(picture, cv2.COLOR_RGB2BGR))
+    report.write_png(args.out, sample_picture(sample, cfg.label_space, camera_names=report.mosaic_names(cfg)))
     print(f'{args.out}: sample {args.index} of {source!r}, cameras {list(cfg.cam_names)}')
 
   return cli.run(picture, prog='vggt_occ_jax.viz.sample', verbose=args.verbosity >= 1)
