@@ -94,6 +94,10 @@ def get_config() -> ml_collections.ConfigDict:
   neck.out_channels = (256, 512, 1024, 1024)
   neck.checkpoint = config_dict.placeholder(str)  # depth_head weights for the DPT neck
   model.num_cameras = 6
+  # k > 1: the model runs each micro-batch in k passes of every k-th sample, the neck and decoder recomputed per
+  # pass in the backward, so their activations exist for micro-batch / k samples (k must divide it). With one
+  # sample per device per pass (k = samples per device per micro-batch) the paper step fits a 16 GiB v5e chip.
+  model.batch_passes = 1
   head = model.head = ml_collections.ConfigDict()
   head.grid_size = data.get_ref('grid_size')  # finest grid, linked to data (decoder scales derive from it)
   head.pc_range = data.get_ref('pc_range')

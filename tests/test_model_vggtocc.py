@@ -1,4 +1,6 @@
-"""VGGTOcc end to end at toy size: shapes, gates, frozen encoder, T = 2, the DINOv2 variant, bf16."""
+"""VGGTOcc end to end at toy size: shapes, gates, frozen encoder, batch passes, T = 2, the DINOv2 variant, bf16."""
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -13,7 +15,7 @@ from vggt_occ_jax.models.occ.model import VGGTOcc, trainable_filter, unused_neck
 H, W = 28, 42  # 2 x 3 patches
 
 
-def _cfg(kind='vggt', frozen=True, dtype='float32') -> config.ModelConfig:
+def _cfg(kind='vggt', frozen=True, dtype='float32', batch_passes=1) -> config.ModelConfig:
   full = synthetic_tiny.get_config()
   cfg = full.model
   cfg.dtype = dtype
@@ -28,20 +30,23 @@ def _cfg(kind='vggt', frozen=True, dtype='float32') -> config.ModelConfig:
   cfg.head.blocks = (('cross', 'conv'), ('cross',), ('conv',))  # every block kind, fewest blocks
   cfg.head.pada.num_points = 2
   full.data.grid_size = (8, 8, 4)  # the head's grid_size refers to it
+  cfg.batch_passes = batch_passes
   return config.parse(full).model
 
 
-def _inputs(t=1):
+def _inputs(t=1, b=1):
+  """b samples of the same rig (six cameras around the ego car), different images."""
   rng = np.random.default_rng(0)
   s = 6 * t
-  k = np.tile(np.array([[20., 0, 21], [0, 20, 14], [0, 0, 1]], np.float32), (1, s, 1, 1))
+  k = np.tile(np.array([[20., 0, 21], [0, 20, 14], [0, 0, 1]], np.float32), (b, s, 1, 1))
   yaw = np.linspace(0, 2 * np.pi, 6, endpoint=False)
   l2c = np.zeros((1, s, 4, 4), np.float32)
   for i in range(s):  # camera i looks along (sin, cos) of yaw, OpenCV axes
     c, sn = np.cos(yaw[i % 6]), np.sin(yaw[i % 6])
     l2c[0, i, :3, :3] = [[c, -sn, 0], [0, 0, -1], [sn, c, 0]]
     l2c[0, i, 3, 3] = 1
-  return (jnp.asarray(rng.uniform(size=(1, s, H, W, 3)), jnp.float32), jnp.asarray(k), jnp.asarray(l2c))
+  l2c = np.tile(l2c, (b, 1, 1, 1))
+  return (jnp.asarray(rng.uniform(size=(b, s, H, W, 3)), jnp.float32), jnp.asarray(k), jnp.asarray(l2c))
 
 
 @pytest.fixture(scope='module')
@@ -49,16 +54,27 @@ def model():
   return VGGTOcc(_cfg(), rngs=nnx.Rngs(0))
 
 
-def test_forward_grads_frozen_encoder(model):
-  images, k, l2c = _inputs()
+def _loss_and_grads(model):
+  """A loss mixing both samples of a batch of 2 (per-sample class weights): (loss, outputs), grads."""
+  images, k, l2c = _inputs(b=2)
+  w = jnp.asarray(np.random.default_rng(1).normal(size=(2, 1, 1, 1, 17)), jnp.float32)
 
   def loss(m):
     out = m(images, k, l2c, return_gates=True)
-    return sum(jnp.mean(jax.nn.log_softmax(l)[..., 1]) for l in out['logits']), out
+    return sum(jnp.mean(jax.nn.log_softmax(l) * w) for l in out['logits']), out
 
-  (_, out), grads = nnx.jit(nnx.value_and_grad(loss, has_aux=True))(model)
-  assert [l.shape for l in out['logits']] == [(1, 2, 2, 1, 17), (1, 4, 4, 2, 17), (1, 8, 8, 4, 17)]
-  assert [g.shape for g in out['gates']] == [(1, 2, 2, 1, 16), (1, 4, 4, 2, 8)]
+  return nnx.jit(nnx.value_and_grad(loss, has_aux=True))(model)
+
+
+@pytest.fixture(scope='module')
+def one_pass(model):
+  return _loss_and_grads(model)
+
+
+def test_forward_grads_frozen_encoder(one_pass):
+  (_, out), grads = one_pass
+  assert [l.shape for l in out['logits']] == [(2, 2, 2, 1, 17), (2, 4, 4, 2, 17), (2, 8, 8, 4, 17)]
+  assert [g.shape for g in out['gates']] == [(2, 2, 2, 1, 16), (2, 4, 4, 2, 8)]
   assert all(np.isfinite(np.asarray(l)).all() for l in out['logits'])
   enc = jax.tree.leaves(grads['encoder'])
   assert enc and all(float(jnp.abs(g).max()) == 0 for g in enc)  # stop_gradient on the frozen encoder
@@ -68,6 +84,23 @@ def test_forward_grads_frozen_encoder(model):
   # The neck parameters with no gradient are exactly those trainable_filter leaves out (NECK_UNUSED).
   for path, g in nnx.to_flat_state(nnx.state(grads['neck'])):
     assert (float(jnp.abs(g[...]).max()) == 0) == unused_neck(('neck', *path), None), path
+
+
+def test_batch_passes_equal_one_pass(one_pass):
+  """model.batch_passes=2 (one sample per pass, head rematerialised) gives the one-pass loss, outputs and
+  gradients. Tolerance: XLA picks other float32 reduction orders for a batch of 1 than of 2, measured up to
+  1.1e-5 of a gradient leaf's largest entry and 1.5e-6 relative on the outputs; 5e-5 of the leaf's largest."""
+  (loss, out), grads = one_pass
+  (loss2, out2), grads2 = _loss_and_grads(VGGTOcc(_cfg(batch_passes=2), rngs=nnx.Rngs(0)))
+  np.testing.assert_allclose(float(loss2), float(loss), rtol=2e-6)
+  for name, a, b in [('outputs', out, out2), ('grads', grads, grads2)]:
+    leaves, leaves2 = jax.tree.leaves(a), jax.tree.leaves(b)
+    assert len(leaves) == len(leaves2) > 0, name
+    for x, y in zip(leaves, leaves2):
+      scale = float(jnp.abs(x).max())
+      np.testing.assert_allclose(np.asarray(y), np.asarray(x), rtol=0, atol=5e-5 * scale + 1e-12, err_msg=name)
+  with pytest.raises(ValueError, match='not divisible by model.batch_passes 3'):
+    jax.eval_shape(lambda: VGGTOcc(_cfg(batch_passes=3), rngs=nnx.Rngs(0))(*_inputs(b=2)))
 
 
 def test_trainable_filter_excludes_frozen_encoder_and_unused_neck(model):

@@ -217,9 +217,12 @@ class ModelConfig:
   encoder: EncoderConfig
   neck: NeckConfig
   head: HeadConfig
+  batch_passes: int  # sequential passes over the batch, head rematerialised per pass (models/occ/model.py)
 
   def __post_init__(self):
     _choice('config.model.dtype', self.dtype, ('float32', 'bfloat16'))
+    if self.batch_passes < 1:
+      raise ConfigError(f'config.model.batch_passes={self.batch_passes} must be >= 1')
 
 
 LOSS_MASKS = (None, 'camera', 'lidar')

@@ -14,6 +14,7 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
+from vggt_occ_jax import batching
 from vggt_occ_jax.config import LabelSpaceConfig, TrainConfig
 from vggt_occ_jax.train import state as state_lib
 from vggt_occ_jax.train.optimizer import global_norm, lr_schedule
@@ -56,16 +57,6 @@ def all_finite(tree) -> jax.Array:
   return jnp.stack(leaves).all() if leaves else jnp.array(True)
 
 
-def _micro_batches(batch: dict[str, jax.Array], accum: int) -> dict[str, jax.Array]:
-  """[B, ...] -> [accum, B / accum, ...]; micro-batch a holds samples a, a + accum, ... so that a batch
-  sharded on its leading dim stays spread over every device in every micro-batch."""
-  def split(x):
-    if x.shape[0] % accum:
-      raise ValueError(f'batch {x.shape[0]} is not divisible by accum_steps {accum}')
-    return jnp.swapaxes(x.reshape(x.shape[0] // accum, accum, *x.shape[1:]), 0, 1)
-  return jax.tree.map(split, batch)
-
-
 def make_train_step(graphdef: nnx.GraphDef, objective: Objective, tx: optax.GradientTransformation,
                     train_cfg: TrainConfig):
   """-> step(state, frozen, batch) -> (state, metrics); metrics are replicated float32/int32 scalars."""
@@ -92,7 +83,7 @@ def make_train_step(graphdef: nnx.GraphDef, objective: Objective, tx: optax.Grad
         add = lambda a, b: jax.tree.map(jnp.add, a, b)
         return (loss_sum + loss, add(terms_sum, terms), rest, add(grad_sum, grads)), None
       zeros = lambda t: jax.tree.map(lambda x: jnp.zeros(x.shape, jnp.float32), t)
-      micro = _micro_batches(batch, accum)
+      micro = jax.tree.map(lambda x: batching.split(x, accum, 'accum_steps'), batch)
       terms0 = jax.eval_shape(lambda: loss_and_grads(
           state.params, frozen, state.rest, jax.tree.map(lambda x: x[0], micro), rng)[1])
       carry0 = (jnp.zeros((), jnp.float32), zeros(terms0), state.rest, zeros(state.params))

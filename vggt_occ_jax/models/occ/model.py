@@ -9,12 +9,18 @@ through the neck and are sampled.
 With ``model.encoder.kind == 'dinov2'`` a per-view DINOv2 encoder replaces the aggregator (Table 5).
 ``model.dtype`` names the mixed-precision policy (models/precision.py; 'bfloat16': torch-autocast numerics,
 float32 parameters); logits always float32.
+``model.batch_passes`` = k > 1 runs the batch in k sequential passes (``batching.split``: pass a holds samples
+a, a + k, ..., so a batch sharded on its leading dim keeps every device busy in every pass), with the neck and
+decoder of each pass rematerialised in the backward: the head's activations exist for B / k samples at a time,
+for one more head forward (the frozen encoder is not recomputed: its tokens are the saved residual). The outputs
+equal one pass over the whole batch (every op is per sample), up to float rounding in the parameter gradients.
 """
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from vggt_occ_jax import batching
 from vggt_occ_jax.config import ModelConfig
 from vggt_occ_jax.geometry import cameras
 from vggt_occ_jax.models.occ.decoder import OccDecoder
@@ -61,6 +67,7 @@ class VGGTOcc(nnx.Module):
     self.layers = enc.layers
     self.frozen = enc.frozen
     self.num_cameras = model.num_cameras
+    self.batch_passes = model.batch_passes
     self.neck = build_neck(model, dim_in, policy=policy, rngs=rngs)
     self.decoder = build_decoder(model, policy=policy, rngs=rngs)
 
@@ -81,9 +88,22 @@ class VGGTOcc(nnx.Module):
       raise ValueError('camera_model and distortion go together')
     if camera_model is not None:
       camera_model, distortion = camera_model[:, :n], distortion[:, :n]
+    args = (images, intrinsics[:, :n], lidar2cam[:, :n], camera_model, distortion)
+    k = self.batch_passes
+    if k == 1:
+      return self._forward(*args, return_gates=return_gates)
+    parts = jax.tree.map(lambda x: batching.split(x, k, 'model.batch_passes'), args)
+    out = jax.lax.map(lambda a: self._forward(*a, return_gates=return_gates, remat_head=True), parts)
+    return jax.tree.map(batching.merge, out)
+
+  def _forward(self, images, intrinsics, lidar2cam, camera_model, distortion, *, return_gates: bool,
+               remat_head: bool = False) -> dict:
+    """Encoder, neck and decoder on one batch (K / lidar2cam / camera_model / distortion of the current cameras);
+    remat_head: the neck and decoder under ``jax.checkpoint``."""
     tokens, patch_start_idx = self.features(images)
-    return run_head(self.neck, self.decoder, tokens, patch_start_idx, tuple(images.shape[2:4]),
-                    intrinsics[:, :n], lidar2cam[:, :n], camera_model, distortion, return_gates=return_gates)
+    head = lambda *a: run_head(self.neck, self.decoder, a[0], patch_start_idx, tuple(images.shape[2:4]), *a[1:],
+                               return_gates=return_gates)
+    return (jax.checkpoint(head) if remat_head else head)(tokens, intrinsics, lidar2cam, camera_model, distortion)
 
 
 def build_neck(model: ModelConfig, dim_in: int, *, policy: Policy, rngs: nnx.Rngs) -> DPTHead:
