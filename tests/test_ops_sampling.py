@@ -129,3 +129,9 @@ def test_memory_linear_in_samples(impl):
   small, big = temp_bytes(32), temp_bytes(128)
   one_hot_big = 512 * 2 * 4 * 128 * 128 * 4  # what a dense one-hot formulation would need at 128x128
   assert big - small < one_hot_big / 20
+
+
+def test_unknown_impl_is_an_error():
+  value, loc, weights = jnp.zeros((1, 2, 1, 4)), jnp.zeros((1, 3, 1, 1, 1, 2)), jnp.ones((1, 3, 1, 1, 1))
+  with pytest.raises(ValueError, match="unknown implementation 'nope': expected 'auto' or one of \\['taps', 'window'\\]"):
+    sampling.ms_deform_sample(value, ((1, 2),), loc, weights, impl='nope')

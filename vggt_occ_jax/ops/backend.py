@@ -90,6 +90,15 @@ def dispatch(choose: Callable[[str], str], impls: Mapping[str, Callable], *args)
   return jax.lax.platform_dependent(*args, **branches)
 
 
+def run(impl: str, choose: Callable[[str], str], impls: Mapping[str, Callable], *args):
+  """``impls[impl](*args)``; impl 'auto': the lowering platform's choice (``dispatch(choose, impls, *args)``)."""
+  if impl == 'auto':
+    return dispatch(choose, impls, *args)
+  if impl not in impls:
+    raise ValueError(f"unknown implementation {impl!r}: expected 'auto' or one of {sorted(impls)}")
+  return impls[impl](*args)
+
+
 def dwconv_impl(platform: str, channels: int) -> str:
   """models/occ/blocks.py's depthwise 3x3x3 convolution of ``channels`` channels: 'shifted' (27 shifted
   multiply-adds, hand-written VJP) | 'conv' (XLA's grouped convolution)."""

@@ -166,6 +166,4 @@ def ms_deform_sample(value: jax.Array, spatial_shapes: Sequence[tuple[int, int]]
   """
   shapes = _check(value, spatial_shapes, locations)
   fns = {name: (lambda v, l, a, fn=fn: fn(v, shapes, l, a)) for name, fn in SAMPLERS.items()}
-  if impl == 'auto':
-    return backend.dispatch(backend.sampling_impl, fns, value, locations, weights)
-  return fns[impl](value, locations, weights)
+  return backend.run(impl, backend.sampling_impl, fns, value, locations, weights)

@@ -98,9 +98,7 @@ def depthwise_conv3d(x: jax.Array, kernel: jax.Array, impl: str = 'auto', out_dt
   """Depthwise 3x3x3 'SAME' correlation (no bias): x [B,X,Y,Z,C], kernel [3,3,3,1,C] -> [B,X,Y,Z,C] in out_dtype
   (default x's; the shifted sums accumulate in x's dtype, the convolution in out_dtype)."""
   fns = {name: functools.partial(fn, out_dtype=out_dtype or x.dtype) for name, fn in DW_IMPLS.items()}
-  if impl == 'auto':
-    return backend.dispatch(lambda platform: backend.dwconv_impl(platform, x.shape[-1]), fns, x, kernel)
-  return fns[impl](x, kernel)
+  return backend.run(impl, lambda platform: backend.dwconv_impl(platform, x.shape[-1]), fns, x, kernel)
 
 
 class DWConv3d(nnx.Module):

@@ -248,8 +248,4 @@ _IMPLS = {'reference': attention_reference, 'chunked': attention_chunked, 'splas
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, impl: str | None = None) -> jax.Array:
   """Attention on [B, N, heads, hd] inputs (fp32 or bf16); returns [B, N, heads, hd] in q.dtype."""
   impl = impl or _DEFAULT_IMPL.get()
-  if impl == 'auto':
-    return backend.dispatch(lambda platform: backend.attention_impl(platform, q.dtype), _IMPLS, q, k, v)
-  if impl not in _IMPLS:
-    raise ValueError(f'unknown attention impl {impl!r}')
-  return _IMPLS[impl](q, k, v)
+  return backend.run(impl, lambda platform: backend.attention_impl(platform, q.dtype), _IMPLS, q, k, v)
