@@ -23,25 +23,11 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
-import time
 
 import machine  # bench/machine.py
 
 SIZES = {'frame': (6, 581), 'global': (1, 3486)}  # (batch, tokens); DINO blocks use the frame size
 HEADS, HD = 6, 64
-
-
-def timeit(fn, runs: int) -> dict:
-  fn()
-  fn()
-  wall, cpu = [], []
-  for _ in range(runs):
-    c0, t0 = time.process_time(), time.perf_counter()
-    fn()
-    wall.append(time.perf_counter() - t0)
-    cpu.append(time.process_time() - c0)
-  return {'min_s': min(wall), 'median_s': statistics.median(wall), 'cpu_s': statistics.median(cpu)}
 
 
 def jax_attention(dtype_name, runs):
@@ -61,7 +47,7 @@ def jax_attention(dtype_name, runs):
                for kk in jax.random.split(jax.random.key(0), 3))
     for name, f in impls.items():
       fj = jax.jit(f)
-      out[f'{kind}/{name}'] = timeit(lambda: jax.block_until_ready(fj(q, k, v)), runs)
+      out[f'{kind}/{name}'] = machine.timed(lambda: jax.block_until_ready(fj(q, k, v)), runs, warmup=2)
   return out
 
 
@@ -119,7 +105,8 @@ def torch_attention(dtype_name, runs):
   for kind, (b, n) in SIZES.items():
     q, k, v = (torch.randn(b, HEADS, n, HD).to(dtype) for _ in range(3))
     with torch.inference_mode():
-      out[f'{kind}/torch_sdpa'] = timeit(lambda: torch.nn.functional.scaled_dot_product_attention(q, k, v), runs)
+      sdpa = torch.nn.functional.scaled_dot_product_attention
+      out[f'{kind}/torch_sdpa'] = machine.timed(lambda: sdpa(q, k, v), runs, warmup=2)
   return out
 
 
@@ -145,7 +132,7 @@ def jax_blocks(dtype_name, runs):
     state = jax.tree.map(lambda s: jnp.asarray(0.05 * rng.standard_normal(s.shape), jnp.float32), state)
     x = jnp.asarray(rng.standard_normal((*SIZES[size], 384)), jnp.float32)  # the residual stream
     f = jax.jit(lambda st, x, tab=tab: nnx.merge(graphdef, st)(x, tab))
-    out[f'block/{kind}'] = timeit(lambda: jax.block_until_ready(f(state, x)), runs)
+    out[f'block/{kind}'] = machine.timed(lambda: jax.block_until_ready(f(state, x)), runs, warmup=2)
   return out
 
 
@@ -190,7 +177,7 @@ def torch_blocks(dtype_name, runs):
     x = torch.randn(b, n, 384).to(dtype)
     cos, sin = torch.randn(n, HD).to(dtype), torch.randn(n, HD).to(dtype)
     with torch.inference_mode():
-      out[f'block/{kind}_torch'] = timeit(lambda: block(x, cos, sin), runs)
+      out[f'block/{kind}_torch'] = machine.timed(lambda: block(x, cos, sin), runs, warmup=2)
   return out
 
 
@@ -223,8 +210,7 @@ def main():
       if not args.no_torch:
         res.update(torch_blocks(dt, args.runs))
     res['encoder_blocks_estimate_s'] = {'jax': encoder_estimate(res, ''), 'torch': encoder_estimate(res, '_torch')}
-    results[dt] = {k: ({kk: round(vv, 5) for kk, vv in v.items()} if isinstance(v, dict) and 'min_s' in v else v)
-                   for k, v in res.items()}
+    results[dt] = res
   print(json.dumps({'bench': 'attention', 'results': results, 'loadavg_before': load_before,
                     'loadavg_after': os.getloadavg(),
                     'machine': machine.describe(),

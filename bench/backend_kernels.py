@@ -20,7 +20,6 @@ compile for one chip of --topology (libtpu; run with ALLOW_MULTIPLE_LIBTPU_LOAD=
 import argparse
 import json
 import os
-import statistics
 import sys
 import time
 
@@ -98,12 +97,7 @@ def cpu_time(runs: int, only) -> dict:
         f = jax.jit(g)
         jax.block_until_ready(f(*args))
         print(case, name, mode, 'warm', file=sys.stderr, flush=True)
-        times = []
-        for _ in range(runs):
-          t0 = time.perf_counter()
-          jax.block_until_ready(f(*args))
-          times.append(time.perf_counter() - t0)
-        out[f'{case}/{name}/{mode}'] = {'median_s': round(statistics.median(times), 4), 'min_s': round(min(times), 4)}
+        out[f'{case}/{name}/{mode}'] = machine.timed(lambda: jax.block_until_ready(f(*args)), runs, warmup=0)
   return out
 
 

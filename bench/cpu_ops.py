@@ -19,10 +19,8 @@ import argparse
 import json
 import os
 import pathlib
-import statistics
 import subprocess
 import sys
-import time
 
 import machine  # bench/machine.py
 
@@ -31,14 +29,7 @@ TOKENS, WIDTH, HIDDEN, HEADS = 3486, 384, 1536, 6
 
 
 def _median_ms(fn, runs: int) -> float:
-  fn()
-  fn()
-  times = []
-  for _ in range(runs):
-    t0 = time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - t0)
-  return round(1e3 * statistics.median(times), 3)
+  return round(1e3 * machine.timed(fn, runs, warmup=2)['median_s'], 3)
 
 
 def _inputs():

@@ -28,7 +28,6 @@ import json
 import os
 import pathlib
 import resource
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -77,19 +76,6 @@ def prepare(config: str, folder: pathlib.Path) -> None:
   np.save(folder / 'images.npy', np.random.default_rng(4002).random((b, s, 3, h, w), np.float32))
 
 
-def _timed(fn, warmup: int, runs: int) -> dict:
-  for _ in range(warmup):
-    fn()
-  times, cpu = [], []
-  for _ in range(runs):
-    c0, t0 = time.process_time(), time.perf_counter()
-    fn()
-    times.append(time.perf_counter() - t0)
-    cpu.append(time.process_time() - c0)
-  return dict(median_s=statistics.median(times), min_s=min(times), times_s=[round(t, 4) for t in times],
-              cpu_s_per_forward=statistics.median(cpu))
-
-
 def jax_worker(config: str, folder: pathlib.Path, dtype: str, warmup: int, runs: int) -> dict:
   os.environ.setdefault('JAX_PLATFORMS', 'cpu')
   import jax
@@ -118,7 +104,7 @@ def jax_worker(config: str, folder: pathlib.Path, dtype: str, warmup: int, runs:
   jax.block_until_ready((state, images))
   _trim()
   rss_loaded = _peak_rss_mb()
-  out = _timed(lambda: jax.block_until_ready(compiled(state, images)), warmup, runs)
+  out = machine.timed(lambda: jax.block_until_ready(compiled(state, images)), runs, warmup)
   return dict(out, side='jax', dtype=dtype, compile_s=round(compile_s, 2), peak_rss_mb=_peak_rss_mb(),
               peak_rss_by_compile_mb=rss_compiled, peak_rss_by_load_mb=rss_loaded,
               xla_temp_mb=mem.temp_size_in_bytes / 2**20, xla_output_mb=mem.output_size_in_bytes / 2**20,
@@ -141,7 +127,7 @@ def torch_worker(config: str, folder: pathlib.Path, dtype: str, warmup: int, run
     with torch.inference_mode(), torch.autocast('cpu', torch.bfloat16, enabled=dtype == 'bfloat16'):
       return model(images)
 
-  out = _timed(forward, warmup, runs)
+  out = machine.timed(forward, runs, warmup)
   return dict(out, side='torch', dtype=dtype, peak_rss_mb=_peak_rss_mb(), peak_rss_by_load_mb=rss_loaded,
               torch_version=torch.__version__, params=sum(p.numel() for p in model.parameters()))
 
@@ -187,7 +173,7 @@ def main():
       j, t = runs.get('jax', {}), runs.get('torch', {})
       if 'median_s' in j and 'median_s' in t:
         ratios[dtype] = dict(speedup=t['median_s'] / j['median_s'], speedup_min=t['min_s'] / j['min_s'],
-                             cpu_ratio=t['cpu_s_per_forward'] / j['cpu_s_per_forward'],
+                             cpu_ratio=t['cpu_s'] / j['cpu_s'],
                              rss_ratio=j['peak_rss_mb'] / t['peak_rss_mb'])
   b, s, h, w = CONFIGS[args.config]['images']
   print(json.dumps({

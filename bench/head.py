@@ -17,7 +17,6 @@ machine is shared: 24 GB); the compiled FLOP count is reported too.
 import argparse
 import json
 import resource
-import statistics
 import subprocess
 import sys
 import time
@@ -92,12 +91,8 @@ def child(dtype_name: str, mode: str, runs: int, query_chunk: int | None, mlp_ch
   t0 = time.perf_counter()
   jax.block_until_ready(fn(state, tokens, k, l2c))
   first = time.perf_counter() - t0
-  times = []
-  for _ in range(runs):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(state, tokens, k, l2c))
-    times.append(time.perf_counter() - t0)
-  print(json.dumps(dict(info, median_s=statistics.median(times), runs_s=times, first_run_s=first,
+  times = machine.timed(lambda: jax.block_until_ready(fn(state, tokens, k, l2c)), runs, warmup=0)
+  print(json.dumps(dict(info, **times, first_run_s=first,
                         peak_rss_gb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20)))
 
 

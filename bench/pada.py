@@ -65,14 +65,8 @@ def _timeit(fn, args, runs):
                 xla_args_gib=round(mem.argument_size_in_bytes / 2**30, 3)) if mem is not None else {}
   if runs == 0:  # compile only: XLA's planned buffers
     return dict(median_s=None, compile_s=round(compile_s, 2), **memory)
-  jax.block_until_ready(compiled(*args))  # warm-up
-  times = []
-  for _ in range(runs):
-    t0 = time.perf_counter()
-    jax.block_until_ready(compiled(*args))
-    times.append(time.perf_counter() - t0)
-  times.sort()
-  return dict(median_s=times[len(times) // 2], min_s=times[0], compile_s=round(compile_s, 2), **memory)
+  times = machine.timed(lambda: jax.block_until_ready(compiled(*args)), runs)
+  return dict(times, compile_s=round(compile_s, 2), **memory)
 
 
 def worker(mode, dtype_name, queries, chunk, runs, stages=(True, True, True)):

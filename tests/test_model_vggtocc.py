@@ -1,7 +1,5 @@
 """VGGTOcc end to end at toy size: shapes, gates, frozen encoder, batch passes, T = 2, the DINOv2 variant, bf16."""
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
