@@ -1,7 +1,7 @@
 """Compiles the paper config's real train step or inference forward for a TPU topology (or simulated CPU devices)
 from abstract shapes, and prints one JSON object: per-chip memory, compile time, FLOPs and projected times.
 
-  python bench/tpu_compile.py --topology v5e:2x4 --what train --per_device 3 --accum 4
+  python bench/tpu_compile.py --topology v5e:2x4 --what train --per_device 3 --accum 4 --set model.batch_passes=3
   python bench/tpu_compile.py --topology v5e:2x4 --what infer --frames 2
   python bench/tpu_compile.py --platform cpu --devices 8 --what train       # XLA:CPU's buffer assignment
   python bench/tpu_compile.py ... --set model.head.mlp_chunk=20000 --dump /tmp/xla_dump

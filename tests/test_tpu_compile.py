@@ -4,8 +4,9 @@ Each compile runs `bench/tpu_compile.py` in a subprocess with ALLOW_MULTIPLE_LIB
 pytest-xdist worker may hold libtpu too) and JAX_PLATFORMS=cpu. The TPU compiler's memory analysis must report
 positive argument, output and temp sizes per chip. No timing is asserted. To stay well under a minute on 2 cores
 the tiny config runs with one block per scale (cross; conv; conv) and a 2-block encoder: every kind of layer,
-the fusion, the three-scale loss, accumulation, AdamW and EMA are still in the program (the TPU compiler's cost
-grows with the number of distinct ops, and a TPU sort costs seconds each).
+the fusion, the three-scale loss, accumulation, the model's batch passes (2 samples per chip in 2 passes),
+AdamW and EMA are still in the program (the TPU compiler's cost grows with the number of distinct ops, and a
+TPU sort costs seconds each).
 """
 
 import json
@@ -23,7 +24,7 @@ SMALL = ("model.head.blocks=(('cross',), ('conv',), ('conv',))", 'model.encoder.
 def compile_tiny(what: str, *extra: str) -> dict:
   env = dict(os.environ, ALLOW_MULTIPLE_LIBTPU_LOAD='1', JAX_PLATFORMS='cpu')
   cmd = [sys.executable, os.path.join(ROOT, 'bench', 'tpu_compile.py'), '--config', 'tiny', '--topology', 'v5e:2x2',
-         '--what', what, '--per_device', '1', '--no_flops', *extra]
+         '--what', what, '--no_flops', *extra]
   for item in SMALL:
     cmd += ['--set', item]
   out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
@@ -31,7 +32,9 @@ def compile_tiny(what: str, *extra: str) -> dict:
   return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.parametrize('what, extra', [('train', ('--accum', '2')), ('infer', ())])
+@pytest.mark.parametrize('what, extra', [
+    ('train', ('--per_device', '2', '--accum', '2', '--set', 'model.batch_passes=2')),
+    ('infer', ('--per_device', '1'))])
 def test_tiny_compiles_for_v5e_2x2(what, extra):
   r = compile_tiny(what, *extra)
   assert r['device_kind'].startswith('TPU v5') and r['chips'] == 4 and r['mesh'] == {'data': 4, 'fsdp': 1}
@@ -40,4 +43,4 @@ def test_tiny_compiles_for_v5e_2x2(what, extra):
     assert mem[field] > 0, (field, mem)
   assert mem['live_bytes'] >= mem['argument_size_in_bytes']
   if what == 'train':  # the donated state aliases the new state
-    assert mem['alias_size_in_bytes'] > 0
+    assert mem['alias_size_in_bytes'] > 0 and 'model.batch_passes=2' in r['overrides']
