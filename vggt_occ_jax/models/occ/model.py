@@ -73,8 +73,7 @@ class VGGTOcc(nnx.Module):
 
   def features(self, images: jax.Array) -> tuple[dict, int]:
     """images [B,S,H,W,3] -> (tokens of the current time's cameras {layer: [B,N,P,D]}, patch_start_idx)."""
-    tokens, patch_start_idx = self.encoder(images, layers=self.layers)
-    tokens = [t[:, :self.num_cameras] for t in tokens]
+    tokens, patch_start_idx = self.encoder(images, layers=self.layers, frames=self.num_cameras)
     if self.frozen:
       tokens = [jax.lax.stop_gradient(t) for t in tokens]
     return dict(zip(self.layers, tokens)), patch_start_idx

@@ -54,10 +54,12 @@ class Aggregator(nnx.Module):
   def patch_start_idx(self) -> int:
     return self.cfg.patch_start_idx
 
-  def __call__(self, images: jax.Array, layers: Sequence[int] | None = None) -> tuple[list[jax.Array], int]:
-    """images [B,S,H,W,3] in [0,1] (H, W multiples of patch_size) -> ([B,S,P,2C] per requested layer, 5).
+  def __call__(self, images: jax.Array, layers: Sequence[int] | None = None,
+               frames: int | None = None) -> tuple[list[jax.Array], int]:
+    """images [B,S,H,W,3] in [0,1] (H, W multiples of patch_size) -> ([B,F,P,2C] per requested layer, 5).
 
-    layers: indices into the `depth` outputs (negative from the end); None = all. Outputs are in the policy's
+    layers: indices into the `depth` outputs (negative from the end); None = all. frames: F, the outputs keep
+    the first F frames only (every frame still attends to all S; None: F = S). Outputs are in the policy's
     float dtype (the residual stream, as under torch autocast).
     """
     cfg = self.cfg
@@ -82,7 +84,10 @@ class Aggregator(nnx.Module):
     apply_g, params_g = layers_lib.unstack(self.global_blocks, self.remat)
     apply = {'frame': apply_f, 'global': apply_g}
     params = {'frame': params_f, 'global': params_g}
-    buf, slot = layers_lib.keep_buffer(cfg.depth, keep, jax.ShapeDtypeStruct((b, s, n_tok, 2 * c), x.dtype))
+    f = s if frames is None else frames
+    groups = max(keep) // k + 1 if keep else 0  # later groups feed no requested layer
+    buf, slot = layers_lib.keep_buffer(cfg.depth, keep, jax.ShapeDtypeStruct((b, f, n_tok, 2 * c), x.dtype),
+                                       runs=groups * k)
 
     def body(carry, j):
       x, buf = carry
@@ -94,10 +99,9 @@ class Aggregator(nnx.Module):
           x = apply[kind](layers_lib.row(params[kind], j * k + i), x, rope[kind])
           outs[kind].append(x.reshape(b, s, n_tok, c))
       for i in range(k):
-        layer = jnp.concatenate([outs['frame'][i], outs['global'][i]], axis=-1)
+        layer = jnp.concatenate([outs['frame'][i][:, :f], outs['global'][i][:, :f]], axis=-1)
         buf = jax.lax.dynamic_update_index_in_dim(buf, layer, slot[j * k + i], 0)
       return (x.reshape(shape['frame']), buf), None
 
-    groups = max(keep) // k + 1 if keep else 0  # later groups feed no requested layer
     (_, buf), _ = jax.lax.scan(body, (x, buf), jnp.arange(groups))
     return [buf[keep.index(i)] for i in wanted], cfg.patch_start_idx

@@ -116,8 +116,11 @@ class DinoEncoder(nnx.Module):
     self.cfg = cfg
     self.patch_embed = DinoViT(cfg, policy=policy, remat=remat, rngs=rngs)
 
-  def __call__(self, images: jax.Array, layers: Sequence[int] | None = None) -> tuple[list[jax.Array], int]:
-    """images [B,S,H,W,3] in [0,1] -> (list of [B,S,1+R+hp*wp,C], patch_start_idx = 1 + R)."""
+  def __call__(self, images: jax.Array, layers: Sequence[int] | None = None,
+               frames: int | None = None) -> tuple[list[jax.Array], int]:
+    """images [B,S,H,W,3] in [0,1] -> (list of [B,F,1+R+hp*wp,C], patch_start_idx = 1 + R); frames: F, only
+    the first F views are encoded (each view is encoded alone; None: F = S)."""
+    images = images if frames is None else images[:, :frames]
     b, s, h, w, _ = images.shape
     wanted = resolve_layers(layers, self.cfg.dino_depth)
     keep = tuple(dict.fromkeys(wanted))  # unique, in order

@@ -149,19 +149,25 @@ def row(params, i):
   return jax.tree.map(lambda a: _index(a, i), params)
 
 
-def keep_buffer(depth: int, keep: Sequence[int], like: jax.ShapeDtypeStruct):
-  """Output buffer [len(keep) + 1, *like.shape] and slot table [depth] for `lax.scan` bodies.
+def keep_buffer(depth: int, keep: Sequence[int], like: jax.ShapeDtypeStruct, runs: int | None = None):
+  """Output buffer [len(keep) (+ 1), *like.shape] and slot table [depth] for `lax.scan` bodies that run blocks
+  0 .. runs - 1 (default: all ``depth``) in order and write every block's output with
+  `dynamic_update_index_in_dim`, so that only the kept layers stay alive.
 
-  slot[i] is block i's position in `keep`, or len(keep) (a scratch slot) when block i is not kept, so one
-  scan body writes every step with `dynamic_update_index_in_dim` and only the kept layers stay alive.
-  `keep` must be unique.
+  slot[i] is block i's position in `keep`; a block that is not kept writes into the slot of the next kept block
+  after it (which overwrites it later), and only blocks after the last kept one into a scratch slot, which
+  exists only when such a block runs. `keep` must be unique.
   """
   if len(set(keep)) != len(keep):
     raise ValueError(f'duplicate layers in {tuple(keep)}')
-  table = [len(keep)] * depth
-  for pos, i in enumerate(keep):
-    table[i] = pos
-  return jnp.zeros((len(keep) + 1, *like.shape), like.dtype), jnp.asarray(table, jnp.int32)
+  runs = depth if runs is None else runs
+  scratch = not keep or runs - 1 > max(keep)
+  table, nxt = [len(keep)] * depth, len(keep)
+  pos = {i: p for p, i in enumerate(keep)}
+  for i in reversed(range(depth)):
+    nxt = pos.get(i, nxt)
+    table[i] = nxt
+  return jnp.zeros((len(keep) + scratch, *like.shape), like.dtype), jnp.asarray(table, jnp.int32)
 
 
 def run_stacked(blocks: nnx.Module, x: jax.Array, *, keep: Sequence[int] = (), remat: bool = False, rope=None):
