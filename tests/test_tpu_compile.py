@@ -43,4 +43,4 @@ def test_tiny_compiles_for_v5e_2x2(what, extra):
     assert mem[field] > 0, (field, mem)
   assert mem['live_bytes'] >= mem['argument_size_in_bytes']
   if what == 'train':  # the donated state aliases the new state
-    assert mem['alias_size_in_bytes'] > 0 and 'model.batch_passes=2' in r['overrides']
+    assert mem['alias_size_in_bytes'] > 0 and r['batch_passes'] == 2

@@ -100,8 +100,11 @@ class VGGTOcc(nnx.Module):
     """Encoder, neck and decoder on one batch (K / lidar2cam / camera_model / distortion of the current cameras);
     remat_head: the neck and decoder under ``jax.checkpoint``."""
     tokens, patch_start_idx = self.features(images)
-    head = lambda *a: run_head(self.neck, self.decoder, a[0], patch_start_idx, tuple(images.shape[2:4]), *a[1:],
-                               return_gates=return_gates)
+
+    def head(tokens, intrinsics, lidar2cam, camera_model, distortion):
+      return run_head(self.neck, self.decoder, tokens, patch_start_idx, tuple(images.shape[2:4]), intrinsics,
+                      lidar2cam, camera_model, distortion, return_gates=return_gates)
+
     return (jax.checkpoint(head) if remat_head else head)(tokens, intrinsics, lidar2cam, camera_model, distortion)
 
 
