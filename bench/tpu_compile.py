@@ -102,8 +102,9 @@ def main():
       bench='tpu_compile', platform=args.platform, topology=args.topology if args.platform == 'tpu' else None,
       device_kind=devices[0].device_kind, chips=n, what=args.what, config=CONFIGS[args.config],
       mesh=dict(job.mesh.shape), frames=args.frames, per_device=per_device, accum_steps=cfg.train.accum_steps,
-      batch_passes=cfg.model.batch_passes, samples_per_step=samples, image_size=list(cfg.data.image_size), grid_size=list(cfg.data.grid_size),
-      dtype=cfg.model.dtype, lovasz_groups=cfg.train.lovasz_groups, overrides=args.set)
+      batch_passes=cfg.model.batch_passes, samples_per_step=samples, image_size=list(cfg.data.image_size),
+      grid_size=list(cfg.data.grid_size), dtype=cfg.model.dtype, lovasz_groups=cfg.train.lovasz_groups,
+      overrides=args.set)
   if not args.no_compile:
     lowered = traced.lower()
     result['lower_s'] = round(time.perf_counter() - t0, 1)
