@@ -113,3 +113,51 @@ def test_heads_convert_with_the_aggregator(dpt_dir, tmp_path):
     from_dir = load_from_converted(nnx.eval_shape(make), out, name + '.')
     from_file = load_from_torch(nnx.eval_shape(make), dpt_dir / 'weights.safetensors', name + '.')
     _assert_same_params(from_dir, from_file)
+
+
+def test_safetensors_reader_dtypes_and_bad_headers(tmp_path):
+  """torch_io reads F32 / F16 / BF16 tensors itself (no mmap, no torch) as float32, equal to torch's upcast."""
+  import safetensors.torch
+
+  from vggt_occ_jax.errors import BadFileError
+  from vggt_occ_jax.models.vggt import torch_io
+
+  g = torch.Generator().manual_seed(0)
+  sd = {'a.w': torch.randn(3, 5, generator=g), 'a.h': torch.randn(4, generator=g).half(),
+        'b.b': torch.randn(2, 3, 2, generator=g).bfloat16()}
+  path = tmp_path / 'mixed.safetensors'
+  safetensors.torch.save_file(sd, str(path))
+  assert torch_io.read_shapes(path) == {k: tuple(v.shape) for k, v in sd.items()}
+  got = torch_io.StateDict(path, 'a.')
+  assert sorted(got) == ['h', 'w']
+  for k, v in {**{f'a.{k}': got[k] for k in got}, 'b.b': torch_io.StateDict(path)['b.b']}.items():
+    assert v.dtype == np.float32
+    np.testing.assert_array_equal(v, sd[k].float().numpy(), err_msg=k)
+  data = path.read_bytes()
+  (tmp_path / 'cut.safetensors').write_bytes(data[:-4])  # the last tensor's bytes are short
+  with pytest.raises(BadFileError, match="cut.safetensors.*'b.b'|cut.safetensors.*bytes"):
+    torch_io.StateDict(tmp_path / 'cut.safetensors')
+  (tmp_path / 'odd.safetensors').write_bytes(data.replace(b'"BF16"', b'"Q7"'))
+  with pytest.raises(BadFileError, match='odd.safetensors'):
+    torch_io.read_shapes(tmp_path / 'odd.safetensors')
+
+
+@pytest.mark.parametrize('fixture', FIXTURES[:1])
+def test_loading_holds_the_params_once(fixture):
+  """Host memory of a load (tracemalloc: NumPy and Python buffers) peaks near the params in their own dtypes
+  (bf16 frozen weights, about half the float32 file), never at the file's tensors beside them: the float32
+  tensors read at once, or a float32 staging copy of the params, would add about the file's size."""
+  import tracemalloc
+
+  from vggt_occ_jax.models.precision import Policy
+
+  path = fixture / 'weights.safetensors'
+  tracemalloc.start()
+  try:
+    model = load_aggregator(path, fixture / 'config.json', policy=Policy.named('bfloat16').frozen())
+    _, peak = tracemalloc.get_traced_memory()
+  finally:
+    tracemalloc.stop()
+  params, file_bytes = sum(v.nbytes for v in _params(model).values()), path.stat().st_size
+  assert params < 0.6 * file_bytes  # most bytes are bf16 weights
+  assert peak < params + 0.25 * file_bytes, (peak, params, file_bytes)

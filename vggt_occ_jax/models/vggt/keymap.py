@@ -112,16 +112,20 @@ class _Target:
 
 
 def apply_rules(tensors: Mapping[str, object], rules: Iterable[Rule], targets: Mapping[Path, Sequence[int]], *,
-                shapes_only: bool = False, allow_unexpected: bool = False) -> dict[Path, np.ndarray]:
+                dtypes: Mapping[Path, object] | None = None, shapes_only: bool = False,
+                allow_unexpected: bool = False) -> dict[Path, np.ndarray]:
   """Maps `tensors` {key: array (or shape tuple when shapes_only)} onto `targets` {nnx path: shape}.
 
   Stacked targets (rule with group `layer`) get rows stacked on axis 0. Raises KeyMappingError with every
-  missing / unexpected / mis-shaped key. Returns {path: float32 array} ({} when shapes_only).
+  missing / unexpected / mis-shaped key. Returns {path: array} in `dtypes` {path: dtype} (default float32;
+  {} when shapes_only). Each tensor is written into its target as it is read and not kept, so with a lazy
+  `tensors` (torch_io.StateDict) the host holds the targets plus one tensor, never the source file.
   """
   rules = [(re.compile(r.pattern), r) for r in rules]
   slots = {p: _Target(tuple(s), stacked=False) for p, s in targets.items()}
-  unexpected, misshaped, converted = [], [], {}
-  for key, value in tensors.items():
+  dtypes = dtypes or {}
+  unexpected, misshaped, out = [], [], {}
+  for key in tensors:
     hit = next(((m, r) for rx, r in rules if (m := rx.fullmatch(key))), None)
     path = parse_path(hit[0].expand(hit[1].target)) if hit else None
     if path not in slots:
@@ -133,6 +137,7 @@ def apply_rules(tensors: Mapping[str, object], rules: Iterable[Rule], targets: M
     layer = m.groupdict().get('layer')
     layer = None if layer is None else int(layer)
     slot.stacked = layer is not None
+    value = tensors[key]
     arr = rule.transform(shape_view(value) if shapes_only else np.asarray(value))
     want = slot.shape[1:] if slot.stacked else slot.shape
     if tuple(arr.shape) != want or (slot.stacked and not 0 <= layer < slot.shape[0]):
@@ -141,8 +146,16 @@ def apply_rules(tensors: Mapping[str, object], rules: Iterable[Rule], targets: M
       slot.sources[layer] = key  # reported as mis-shaped, not again as missing
       continue
     slot.sources[layer] = key
-    if not shapes_only:
-      converted[(path, layer)] = arr
+    if shapes_only:
+      continue
+    dtype = dtypes.get(path, np.float32)
+    if slot.stacked:
+      if path not in out:
+        out[path] = np.empty(slot.shape, dtype)
+      out[path][layer] = arr
+    else:
+      out[path] = np.asarray(arr, dtype)
+    del value, arr
   missing = []
   for path, slot in slots.items():
     want = set(range(slot.shape[0])) if slot.stacked else {None}
@@ -152,12 +165,4 @@ def apply_rules(tensors: Mapping[str, object], rules: Iterable[Rule], targets: M
       missing.append(f'{path_str(path)}{rows} {slot.shape}')
   if missing or unexpected or misshaped:
     raise KeyMappingError(missing, unexpected, misshaped)
-  if shapes_only:
-    return {}
-  out = {}
-  for path, slot in slots.items():
-    if slot.stacked:
-      out[path] = np.stack([converted.pop((path, i)) for i in range(slot.shape[0])]).astype(np.float32, copy=False)
-    else:
-      out[path] = np.asarray(converted.pop((path, None)), np.float32)
   return out

@@ -65,10 +65,15 @@ def _strip(tensors: Mapping[str, object], prefix: str) -> dict[str, object]:
   return {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
 
 
+def param_dtypes(module: nnx.Module) -> dict[keymap.Path, np.dtype]:
+  """{nnx path: dtype} of the module's Params (works on nnx.eval_shape'd modules)."""
+  return {p: v.dtype for p, v in nnx.to_flat_state(nnx.state(module, nnx.Param))}
+
+
 def fill(module: nnx.Module, arrays: dict[keymap.Path, np.ndarray]) -> nnx.Module:
   """Moves {nnx path: array} into the module's Params, each cast to its param's dtype (in place; `arrays` is
   emptied as it goes, so host copies are freed one by one); returns the module."""
-  dtypes = {p: v.dtype for p, v in nnx.to_flat_state(nnx.state(module, nnx.Param))}
+  dtypes = param_dtypes(module)
   flat = {}
   while arrays:
     path, a = arrays.popitem()
@@ -79,9 +84,14 @@ def fill(module: nnx.Module, arrays: dict[keymap.Path, np.ndarray]) -> nnx.Modul
 
 
 def convert_module(module: nnx.Module, tensors: Mapping[str, np.ndarray], *, strict: bool = True) -> nnx.Module:
-  """Fills `module` from torch tensors (keys relative to the module). strict=False ignores extra keys."""
-  arrays = keymap.apply_rules(tensors, rules_for(module), param_shapes(module), allow_unexpected=not strict)
-  del tensors  # the stacked layers are copies: the caller's temporary dict need not outlive the conversion
+  """Fills `module` from torch tensors (keys relative to the module). strict=False ignores extra keys.
+
+  The host arrays are built in the params' own dtypes (bf16 weights of a frozen policy are rounded on the host
+  as the device would), so loading holds the params once on the host, not a float32 copy beside them.
+  """
+  arrays = keymap.apply_rules(tensors, rules_for(module), param_shapes(module), dtypes=param_dtypes(module),
+                              allow_unexpected=not strict)
+  del tensors  # a torch_io.StateDict holds the file (memory-mapped .pt) open
   return fill(module, arrays)
 
 
@@ -165,9 +175,7 @@ def convert_checkpoint(checkpoint, output, *, config=None, heads: Sequence[str] 
   ckptr = ocp.StandardCheckpointer()
   for name in (AGGREGATOR, *heads):  # one component in memory at a time
     module = abstract(component(name, cfg, head_kwargs))
-    tensors = _strip(torch_io.read_state_dict(checkpoint, name + '.'), name + '.')
-    arrays = keymap.apply_rules(tensors, rules_for(module), param_shapes(module))
-    del tensors
+    arrays = keymap.apply_rules(torch_io.StateDict(checkpoint, name + '.'), rules_for(module), param_shapes(module))
     ckptr.save(output / name, _nest(arrays), force=overwrite)
     ckptr.wait_until_finished()
   meta = {'aggregator': cfg.to_dict(), 'heads': head_kwargs, 'source': str(checkpoint)}
@@ -223,7 +231,7 @@ def load_from_torch(module: nnx.Module, path, prefix: str, *, strict: bool = Tru
   strict=False ignores tensors the module has no param for (e.g. a neck without the DPT output convs); a
   missing one is always an error.
   """
-  return convert_module(module, _strip(torch_io.read_state_dict(path, prefix), prefix), strict=strict)
+  return convert_module(module, torch_io.StateDict(path, prefix), strict=strict)
 
 
 def load_from_converted(module: nnx.Module, directory, prefix: str, *, strict: bool = True) -> nnx.Module:
