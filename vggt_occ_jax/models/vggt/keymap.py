@@ -104,6 +104,19 @@ def aggregator_rules() -> list[Rule]:
 
 # --- engine --------------------------------------------------------------------------------------------------
 
+# Host arrays start on this boundary: jax.device_put then hands them to XLA:CPU without a copy (measured; a
+# NumPy allocation, 16-byte aligned, is copied), so a loaded param is never on the host twice.
+HOST_ALIGNMENT = 64
+
+
+def host_array(shape: Sequence[int], dtype) -> np.ndarray:
+  """An uninitialised C-contiguous array of `shape` whose data starts on a HOST_ALIGNMENT-byte boundary."""
+  dtype = np.dtype(dtype)
+  raw = np.empty(int(np.prod(shape)) * dtype.itemsize + HOST_ALIGNMENT, np.uint8)
+  start = -raw.ctypes.data % HOST_ALIGNMENT
+  return raw[start:start + raw.size - HOST_ALIGNMENT].view(dtype).reshape(shape)
+
+
 @dataclasses.dataclass
 class _Target:
   shape: tuple[int, ...]
@@ -117,9 +130,9 @@ def apply_rules(tensors: Mapping[str, object], rules: Iterable[Rule], targets: M
   """Maps `tensors` {key: array (or shape tuple when shapes_only)} onto `targets` {nnx path: shape}.
 
   Stacked targets (rule with group `layer`) get rows stacked on axis 0. Raises KeyMappingError with every
-  missing / unexpected / mis-shaped key. Returns {path: array} in `dtypes` {path: dtype} (default float32;
-  {} when shapes_only). Each tensor is written into its target as it is read and not kept, so with a lazy
-  `tensors` (torch_io.StateDict) the host holds the targets plus one tensor, never the source file.
+  missing / unexpected / mis-shaped key. Returns {path: array (host_array)} in `dtypes` {path: dtype} (default
+  float32; {} when shapes_only). Each tensor is written into its target as it is read and not kept, so with a
+  lazy `tensors` (torch_io.StateDict) the host holds the targets plus one tensor, never the source file.
   """
   rules = [(re.compile(r.pattern), r) for r in rules]
   slots = {p: _Target(tuple(s), stacked=False) for p, s in targets.items()}
@@ -148,13 +161,9 @@ def apply_rules(tensors: Mapping[str, object], rules: Iterable[Rule], targets: M
     slot.sources[layer] = key
     if shapes_only:
       continue
-    dtype = dtypes.get(path, np.float32)
-    if slot.stacked:
-      if path not in out:
-        out[path] = np.empty(slot.shape, dtype)
-      out[path][layer] = arr
-    else:
-      out[path] = np.asarray(arr, dtype)
+    if path not in out:
+      out[path] = host_array(slot.shape, dtypes.get(path, np.float32))
+    out[path][() if layer is None else layer] = arr
     del value, arr
   missing = []
   for path, slot in slots.items():

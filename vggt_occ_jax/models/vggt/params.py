@@ -77,7 +77,9 @@ def fill(module: nnx.Module, arrays: dict[keymap.Path, np.ndarray]) -> nnx.Modul
   flat = {}
   while arrays:
     path, a = arrays.popitem()
-    flat[path] = jnp.asarray(a, dtypes.get(path, jnp.float32))
+    dtype = dtypes.get(path, jnp.float32)
+    # device_put takes an aligned host array of the param's dtype (keymap.host_array) without a copy on CPU
+    flat[path] = jax.device_put(a) if a.dtype == dtype else jnp.asarray(a, dtype)
     del a
   nnx.update(module, nnx.from_flat_state(flat))
   return module
