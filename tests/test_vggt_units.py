@@ -106,6 +106,22 @@ def test_mlp_gelu_is_exact_erf():
   assert np.abs(np.asarray(jax.nn.gelu(x, approximate=True) - exact)).max() > 1e-4  # the two do differ here
 
 
+def test_bf16_stack_rows_copy_no_stack():
+  """A scan over a frozen bf16 weight stack compiles on CPU without a float32 or uint16 copy of the whole stack
+  (layers.row; XLA:CPU upcasts a bf16 dynamic-slice and would hoist the stack's conversion out of the loop)."""
+  stack = jnp.ones((4, 256, 256), jnp.bfloat16)
+
+  def f(w, x):
+    def body(h, i):
+      return jnp.dot(h.astype(jnp.bfloat16), layers.row(w, i), preferred_element_type=jnp.float32), None
+    return jax.lax.scan(body, x, jnp.arange(4))[0]
+
+  compiled = jax.jit(f).lower(stack, jnp.ones((8, 256), jnp.float32)).compile()
+  temp = compiled.memory_analysis().temp_size_in_bytes
+  assert temp < stack.nbytes / 2, (temp, stack.nbytes)
+  np.testing.assert_array_equal(np.asarray(compiled(stack, jnp.ones((8, 256)))), 256.0**4)
+
+
 def test_config_presets_and_validation():
   full = json.loads((fixtures_dir() / 'vggt' / 'full_vggt_keys.json').read_text())
   shapes = {k['key']: k['shape'] for k in full['keys']}

@@ -43,8 +43,12 @@ CPU times are the benchmarks' medians on 2 cores.
   on 2 cores (load 13-14): forward 1.66 s vs 1.94 s, fwd+bwd 2.85 s vs 3.77 s. GPU: 'taps' (not measured).
 
 - one block's row of a bf16 weight stack inside the encoder's scan (models/vggt/layers.py): XLA:CPU runs a bf16
-  dynamic-slice in float32, converting the whole stack to a float32 copy hoisted out of the scan, so on CPU the
-  row is sliced as its uint16 bit pattern ('bits'). On TPU the bitcasts of the closed-over stack made the
+  dynamic-slice in float32 and hoists the conversion of the whole closed-over stack out of the scan (a float32
+  copy of every frozen weight stack); slicing the stack's uint16 bit pattern instead left a uint16 copy of
+  each. On CPU the stack passes through an optimization barrier on (stack, block index) inside the scan body
+  ('barrier'), so nothing of it is loop-invariant: each step converts only its row. XLA temp of
+  bench/encoder.py's frozen bf16 forward: bench config 151.6 -> 110.0 MiB, VGGT-1B at 6 x 378x672 3171 ->
+  1586 MiB, outputs bit-identical, time unchanged. On TPU the bitcasts of the closed-over stack made the
   compiler keep uint16 copies of the frozen stacks, so TPU and GPU slice the bf16 stack directly ('plain'):
   bench/tpu_compile.py --what infer (paper config, v5e:2x4, one sample per chip) temp 2.17 -> 1.45 GiB.
 """
@@ -108,8 +112,8 @@ def dwconv_impl(platform: str, channels: int) -> str:
 
 
 def stack_slice_impl(platform: str) -> str:
-  """models/vggt/layers.py's row of a bf16 stack: 'bits' (slice the uint16 pattern) | 'plain'."""
-  return 'bits' if platform == 'cpu' else 'plain'
+  """models/vggt/layers.py's row of a bf16 stack: 'barrier' (the stack behind an optimization barrier) | 'plain'."""
+  return 'barrier' if platform == 'cpu' else 'plain'
 
 
 def sampling_impl(platform: str) -> str:

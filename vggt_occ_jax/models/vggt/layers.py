@@ -143,16 +143,17 @@ def _index_plain(a: jax.Array, i) -> jax.Array:
   return jax.lax.dynamic_index_in_dim(a, i, keepdims=False)
 
 
-def _index_bits(a: jax.Array, i) -> jax.Array:
-  """Row i of a bf16 stack, sliced as its 16-bit pattern (ops/backend.py: stack_slice_impl)."""
-  bits = jax.lax.dynamic_index_in_dim(jax.lax.bitcast_convert_type(a, jnp.uint16), i, keepdims=False)
-  return jax.lax.bitcast_convert_type(bits, jnp.bfloat16)
+def _index_barrier(a: jax.Array, i) -> jax.Array:
+  """Row i of a bf16 stack seen through an optimization barrier on (stack, i), so that no conversion of the whole
+  stack can be hoisted out of the scan (ops/backend.py: stack_slice_impl)."""
+  a, _ = jax.lax.optimization_barrier((a, i))
+  return jax.lax.dynamic_index_in_dim(a, i, keepdims=False)
 
 
 def _index(a: jax.Array, i) -> jax.Array:
   if a.dtype != jnp.bfloat16:
     return _index_plain(a, i)
-  return backend.dispatch(backend.stack_slice_impl, {'plain': _index_plain, 'bits': _index_bits}, a, i)
+  return backend.dispatch(backend.stack_slice_impl, {'plain': _index_plain, 'barrier': _index_barrier}, a, i)
 
 
 def row(params, i):
