@@ -7,7 +7,8 @@ Configs (``--config``):
   1 warm-up, 2 timed runs by default.
 Weights: the replica's own (torch default) init, seeded, saved once as a safetensors state_dict with the
 official key names and loaded by both sides; images uniform in [0, 1], seeded. Both sides return every layer
-(as the official forward). bf16 is JAX's bfloat16 policy (models/precision.py) and torch's
+(as the official forward): torch as a list, JAX as one stacked array (``Aggregator(..., stacked=True)``, the
+scan's own buffer; a list would be a copy of it). bf16 is JAX's bfloat16 policy (models/precision.py) and torch's
 ``torch.autocast('cpu', torch.bfloat16)``; torch runs with 2 threads (the machine's cores).
 
 Each (side, precision) runs in its own subprocess, so its peak RSS (ru_maxrss) is its own; the sides alternate
@@ -92,7 +93,7 @@ def jax_worker(config: str, folder: pathlib.Path, dtype: str, warmup: int, runs:
   # Compiled from shapes before any weight is loaded, so the compiler's peak and the weights never coexist.
   graphdef, abstract = nnx.split(nnx.eval_shape(lambda: Aggregator(cfg, policy=policy, rngs=nnx.Rngs(0))))
   b, s, h, w = CONFIGS[config]['images']
-  forward = jax.jit(lambda st, x: nnx.merge(graphdef, st)(x)[0])
+  forward = jax.jit(lambda st, x: nnx.merge(graphdef, st)(x, stacked=True)[0])  # the scan's buffer, no copy
   t0 = time.perf_counter()
   compiled = forward.lower(abstract, jax.ShapeDtypeStruct((b, s, h, w, 3), jnp.float32)).compile()
   compile_s = time.perf_counter() - t0

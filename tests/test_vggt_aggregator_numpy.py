@@ -2,6 +2,7 @@
 0/2 registers, non-square grids) against a float64 NumPy re-implementation written from the reference spec
 (sections 2-5), through the torch-keyed converter. The fixtures stay the truth; this checks generality."""
 
+import jax
 import numpy as np
 import pytest
 import scipy.special
@@ -143,8 +144,9 @@ def test_random_config_matches_numpy_float64(name):
   images = rng.integers(0, 256, (b, s, 3, h, w)) / 255.0
   want = numpy_aggregator(sd, cfg, images)
   model = core.convert_module(nnx.eval_shape(lambda: Aggregator(cfg, rngs=nnx.Rngs(0))), sd)
-  outs, psi = nnx.jit(lambda m, x: m(x))(model, images.transpose(0, 1, 3, 4, 2).astype(np.float32))
-  assert psi == 1 + cfg.num_register_tokens and len(outs) == cfg.depth
+  outs, psi = nnx.jit(lambda m, x: m(x, stacked=True))(
+      model, images.transpose(0, 1, 3, 4, 2).astype(np.float32))
+  assert int(psi) == 1 + cfg.num_register_tokens and outs.shape[0] == cfg.depth
   for i, (o, ref) in enumerate(zip(outs, want)):
     # float32 vs float64 over a few blocks of O(1) tokens (the fixtures' fp32/fp64 floor is 3.4e-6).
     np.testing.assert_allclose(np.asarray(o), ref, rtol=0, atol=5e-5, err_msg=f'layer {i}')
@@ -156,3 +158,16 @@ def test_random_config_matches_numpy_float64(name):
   assert len(some) == len(layers)
   for i, o in zip(layers, some):
     np.testing.assert_allclose(np.asarray(o), want[i][:, :frames], rtol=0, atol=5e-5, err_msg=f'layer {i}')
+
+
+def test_stacked_layers_are_the_scan_buffer():
+  """stacked=True returns the scan's layer buffer itself (the jitted call's output is the while loop's result);
+  a list of layers is made of slices copied out of it."""
+  kw, (b, s, h, w) = CONFIGS[sorted(CONFIGS)[0]]
+  graphdef, state = nnx.split(nnx.eval_shape(lambda: Aggregator(AggregatorConfig(patch_embed='custom', **kw),
+                                                                rngs=nnx.Rngs(0))))
+  images = jax.ShapeDtypeStruct((b, s, h, w, 3), np.float32)
+  for stacked in (False, True):
+    hlo = jax.jit(lambda st, x: nnx.merge(graphdef, st)(x, stacked=stacked)[0]).lower(state, images).compile().as_text()
+    root = next(line for line in hlo[hlo.index('ENTRY'):].splitlines() if 'ROOT' in line)
+    assert ('get-tuple-element(%while' in root) == stacked, root

@@ -55,12 +55,16 @@ class Aggregator(nnx.Module):
     return self.cfg.patch_start_idx
 
   def __call__(self, images: jax.Array, layers: Sequence[int] | None = None,
-               frames: int | None = None) -> tuple[list[jax.Array], int]:
+               frames: int | None = None, stacked: bool = False) -> tuple[list[jax.Array] | jax.Array, int]:
     """images [B,S,H,W,3] in [0,1] (H, W multiples of patch_size) -> ([B,F,P,2C] per requested layer, 5).
 
     layers: indices into the `depth` outputs (negative from the end); None = all. frames: F, the outputs keep
     the first F frames only (every frame still attends to all S; None: F = S). Outputs are in the policy's
-    float dtype (the residual stream, as under torch autocast).
+    float dtype (the residual stream, as under torch autocast). stacked=True returns them as one array
+    [len(layers), B,F,P,2C]: when the requested layers are distinct and in order and the last one is the last
+    block run, that is the scan's own buffer, so the outputs of a jitted call are not copied out of it (a list
+    of layers as outputs is a second buffer of the same size: 1.4 GiB for all 24 layers of VGGT-1B at 6 x
+    378x672).
     """
     cfg = self.cfg
     b, s, h, w, _ = images.shape
@@ -104,4 +108,7 @@ class Aggregator(nnx.Module):
       return (x.reshape(shape['frame']), buf), None
 
     (_, buf), _ = jax.lax.scan(body, (x, buf), jnp.arange(groups))
-    return [buf[keep.index(i)] for i in wanted], cfg.patch_start_idx
+    order = [keep.index(i) for i in wanted]
+    if not stacked:
+      return [buf[i] for i in order], cfg.patch_start_idx
+    return (buf if order == list(range(len(buf))) else buf[jnp.asarray(order)]), cfg.patch_start_idx
