@@ -135,7 +135,7 @@ def test_safetensors_reader_dtypes_and_bad_headers(tmp_path):
     np.testing.assert_array_equal(v, sd[k].float().numpy(), err_msg=k)
   data = path.read_bytes()
   (tmp_path / 'cut.safetensors').write_bytes(data[:-4])  # the last tensor's bytes are short
-  with pytest.raises(BadFileError, match="cut.safetensors.*'b.b'|cut.safetensors.*bytes"):
+  with pytest.raises(BadFileError, match='cut.safetensors.*bytes'):
     torch_io.StateDict(tmp_path / 'cut.safetensors')
   (tmp_path / 'odd.safetensors').write_bytes(data.replace(b'"BF16"', b'"Q7"'))
   with pytest.raises(BadFileError, match='odd.safetensors'):

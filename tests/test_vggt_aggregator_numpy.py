@@ -151,9 +151,9 @@ def test_random_config_matches_numpy_float64(name):
     # float32 vs float64 over a few blocks of O(1) tokens (the fixtures' fp32/fp64 floor is 3.4e-6).
     np.testing.assert_allclose(np.asarray(o), ref, rtol=0, atol=5e-5, err_msg=f'layer {i}')
   # Some layers (repeated, out of order, the blocks between them written into the next kept slot) of the first
-  # frames only: the same numbers as those layers' full outputs.
+  # frames only, stacked (gathered from the scan's buffer): the same numbers as those layers' full outputs.
   layers, frames = (cfg.depth - 2, 0, cfg.depth - 2), max(s - 1, 1)
-  some, _ = nnx.jit(lambda m, x: m(x, layers=layers, frames=frames))(
+  some, _ = nnx.jit(lambda m, x: m(x, layers=layers, frames=frames, stacked=True))(
       model, images.transpose(0, 1, 3, 4, 2).astype(np.float32))
   assert len(some) == len(layers)
   for i, o in zip(layers, some):
