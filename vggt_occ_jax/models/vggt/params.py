@@ -71,14 +71,14 @@ def param_dtypes(module: nnx.Module) -> dict[keymap.Path, np.dtype]:
 
 
 def fill(module: nnx.Module, arrays: dict[keymap.Path, np.ndarray]) -> nnx.Module:
-  """Moves {nnx path: array} into the module's Params, each cast to its param's dtype (in place; `arrays` is
-  emptied as it goes, so host copies are freed one by one); returns the module."""
+  """Moves {nnx path: array} into the module's Params (in place; returns the module). `arrays` is emptied as it
+  goes: an array already in its param's dtype is handed over with jax.device_put (on CPU an aligned one,
+  keymap.host_array, becomes the param's buffer without a copy), any other is cast and its host copy freed."""
   dtypes = param_dtypes(module)
   flat = {}
   while arrays:
     path, a = arrays.popitem()
     dtype = dtypes.get(path, jnp.float32)
-    # device_put takes an aligned host array of the param's dtype (keymap.host_array) without a copy on CPU
     flat[path] = jax.device_put(a) if a.dtype == dtype else jnp.asarray(a, dtype)
     del a
   nnx.update(module, nnx.from_flat_state(flat))
