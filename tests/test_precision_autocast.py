@@ -18,6 +18,7 @@ from vggt_occ_jax.models import linear
 from vggt_occ_jax.models.precision import Policy
 from vggt_occ_jax.models.vggt import layers
 from vggt_occ_jax.models.vggt.params import load_aggregator
+from vggt_occ_jax.ops import cpu_kernels
 
 # autocast's own error varies by a few % with the rounding order of equally exact kernels; 1.1x is the bar.
 RATIO = 1.1
@@ -54,8 +55,13 @@ def test_policy_dtypes():
     linear.Linear(4, 4, policy=jnp.bfloat16, rngs=nnx.Rngs(0))
 
 
-def test_bf16_block_keeps_autocast_float32_ops():
-  """In a bf16 Block, every dot is bf16 x bf16 -> f32; LayerNorm, LayerScale, GELU and the residual are f32."""
+@pytest.mark.parametrize('kernels', ['0', '1'], ids=['xla', 'cpu_kernels'])
+def test_bf16_block_keeps_autocast_float32_ops(kernels, monkeypatch):
+  """In a bf16 Block, every dot is bf16 x bf16 -> f32; LayerNorm, LayerScale, GELU and the residual are f32.
+
+  With the CPU kernels (ops/cpu_kernels.py, where they run) the 4 Linear layers are its bf16 custom calls.
+  """
+  monkeypatch.setenv('VGGT_OCC_CPU_KERNELS', kernels)
   policy = Policy.named('bfloat16')
   block = layers.Block(32, 2, mlp_ratio=2.0, qkv_bias=True, proj_bias=True, ffn_bias=True, qk_norm=True,
                        init_values=0.5, norm_eps=1e-5, kernel_init=layers.TORCH_LINEAR_INIT, policy=policy,
@@ -66,7 +72,11 @@ def test_bf16_block_keeps_autocast_float32_ops():
   assert f(params, x).dtype == jnp.float32
   hlo = f.lower(params, x).as_text()
   dots = re.findall(r'stablehlo.dot_general .*: \((tensor<[^>]*>), (tensor<[^>]*>)\) -> (tensor<[^>]*>)', hlo)
-  assert len(dots) == 6, dots  # qkv, q k^T, p v, proj, fc1, fc2
+  linears = re.findall(r'stablehlo.custom_call @vggt_occ_linear_bf16.*: \((tensor<[^>]*>), (tensor<[^>]*>), '
+                       r'(tensor<[^>]*>)\) -> (tensor<[^>]*>)', hlo)
+  assert len(linears) == (4 if kernels == '1' and cpu_kernels.available() else 0), linears
+  assert all(all(t.endswith('xbf16>') for t in types) for types in linears), linears
+  assert len(dots) + len(linears) == 6, dots  # qkv, q k^T, p v, proj, fc1, fc2 (head dim 16: XLA attention)
   assert all(a.endswith('xbf16>') and b.endswith('xbf16>') and out.endswith('xf32>') for a, b, out in dots), dots
   erfs = re.findall(r'chlo.erfc? .*: (tensor<[^>]*>) ->', hlo)  # exact GELU (x/2 erfc(-x/sqrt 2))
   assert erfs and all(t.endswith('xf32>') for t in erfs), erfs

@@ -4,20 +4,44 @@ Operands (inputs, kernel, bias) in the policy's compute dtype, accumulation and 
 the result rounded to the compute dtype: with bf16 compute this is torch autocast's linear / conv. On XLA:CPU
 it is also the fast form: a bf16 x bf16 -> f32 dot runs on AMX through YNNPACK (~1.5 TFLOP/s on 2 Xeon cores
 against ~0.25 for float32), while a bf16 -> bf16 dot is upcast to a float32 dot. With a float32 (or float64)
-policy these are ``nnx.Linear`` / ``nnx.Conv``. Same params (Linear kernel [in, out], Conv kernel
+policy these are ``nnx.Linear`` / ``nnx.Conv``. On CPUs with AMX-BF16 a bf16 Linear runs the AMX kernel of
+``ops/cpu_kernels.py`` instead of XLA's dot (the same numerics, 1.5-2.5x faster; ``ops/backend.py``). Same params (Linear kernel [in, out], Conv kernel
 [*window, in, out], bias [out]) in the policy's weight dtype.
 """
 
 import jax
+import jax.numpy as jnp
 from flax import nnx
 
 from vggt_occ_jax.models.precision import Policy
+from vggt_occ_jax.ops import backend, cpu_kernels
 
 
 def _policy_kwargs(policy: Policy) -> dict:
   if not isinstance(policy, Policy):
     raise TypeError(f'expected a precision.Policy, got {policy!r}')
   return dict(dtype=policy.compute_dtype, param_dtype=policy.weight_dtype, preferred_element_type=policy.float_dtype)
+
+
+def _xla_dense(x: jax.Array, w: jax.Array, b: jax.Array) -> jax.Array:
+  """bf16(x [M, K] w [K, N] + b [N]), float32 accumulation and bias add: what ``Linear`` computes in bf16."""
+  return (jnp.dot(x, w, preferred_element_type=jnp.float32) + b.astype(jnp.float32)).astype(x.dtype)
+
+
+@jax.custom_vjp
+def _amx_dense(x: jax.Array, w: jax.Array, b: jax.Array) -> jax.Array:
+  return cpu_kernels.linear_bf16(x, w, b)
+
+
+def _amx_dense_fwd(x, w, b):
+  return cpu_kernels.linear_bf16(x, w, b), (x, w, b)
+
+
+def _amx_dense_bwd(res, dy):
+  return jax.vjp(_xla_dense, *res)[1](dy)  # the XLA form's VJP: the same function
+
+
+_amx_dense.defvjp(_amx_dense_fwd, _amx_dense_bwd)
 
 
 class Linear(nnx.Linear):
@@ -27,7 +51,17 @@ class Linear(nnx.Linear):
     super().__init__(in_features, out_features, **_policy_kwargs(policy), **kwargs)
 
   def __call__(self, x: jax.Array, out_sharding=None) -> jax.Array:
-    return super().__call__(x, out_sharding=out_sharding).astype(self.dtype)
+    xla = lambda x: super(Linear, self).__call__(x, out_sharding=out_sharding).astype(self.dtype)
+    k, n = self.in_features, self.out_features
+    if out_sharding is not None or not cpu_kernels.supports_linear(self.dtype, k, n):
+      return xla(x)
+
+    def amx(x):
+      w = self.kernel[...].astype(self.dtype)
+      b = self.bias[...].astype(self.dtype) if self.bias is not None else jnp.zeros((n,), self.dtype)
+      return _amx_dense(x.astype(self.dtype).reshape(-1, k), w, b).reshape(*x.shape[:-1], n)
+
+    return backend.dispatch(backend.linear_impl, {'amx': amx, 'xla': xla}, x)
 
 
 class Conv(nnx.Conv):

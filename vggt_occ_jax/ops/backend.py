@@ -59,18 +59,20 @@ from collections.abc import Callable, Mapping
 import jax
 import jax.numpy as jnp
 
+from vggt_occ_jax.ops import cpu_kernels
+
 PLATFORMS = ('cpu', 'tpu', 'gpu')
 TPU_LANES = 128  # a TPU vector register's minor dimension
 
 
-def attention_impl(platform: str, dtype) -> str:
+def attention_impl(platform: str, dtype, head_dim: int) -> str:
   """The ``models/vggt/attention.py`` implementation for inputs of ``dtype`` lowered for ``platform``."""
   half = jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16)
   if platform == 'tpu':
     return 'chunked' if jnp.dtype(dtype) == jnp.float64 else 'splash'
   if platform == 'gpu':
     return 'cudnn' if half else 'chunked'
-  return 'chunked'
+  return 'cpu' if cpu_kernels.supports_attention(dtype, head_dim) and cpu_kernels.available() else 'chunked'
 
 
 @functools.cache
@@ -101,6 +103,11 @@ def run(impl: str, choose: Callable[[str], str], impls: Mapping[str, Callable], 
   if impl not in impls:
     raise ValueError(f"unknown implementation {impl!r}: expected 'auto' or one of {sorted(impls)}")
   return impls[impl](*args)
+
+
+def linear_impl(platform: str) -> str:
+  """models/linear.py's bf16 Linear (K, N multiples of 32): 'amx' (ops/cpu_kernels.py) | 'xla' (XLA's dot)."""
+  return 'amx' if platform == 'cpu' and cpu_kernels.available() else 'xla'
 
 
 def dwconv_impl(platform: str, channels: int) -> str:

@@ -23,8 +23,12 @@ Implementations (``impl``):
   mesh axis when it divides, else the heads, else replicated. TPU only (``interpret=True`` runs the kernel in
   the Pallas interpreter, e.g. on CPU, for tests).
 - ``"cudnn"``: ``jax.nn.dot_product_attention(implementation="cudnn")`` (GPU, fp16/bf16).
+- ``"cpu"``: the CPU kernel (``ops/cpu_kernels.py``; bf16 on AMX, float32 on AVX-512; head dim a multiple of 32),
+  the numerics of torch's CPU flash attention (under autocast for bf16). Its VJP is the chunked loop's backward on
+  the kernel's output and logsumexp.
 - ``"auto"`` (default): per the platform the call is lowered for (``vggt_occ_jax/ops/backend.py``, where each
-  choice is explained): splash on TPU, cudnn on GPU for half-precision inputs, otherwise chunked.
+  choice is explained): splash on TPU, cudnn on GPU for half-precision inputs, cpu on CPUs that run it (bf16 and
+  float32), otherwise chunked.
 
 ``with implementation("reference"): ...`` changes the default ``impl`` for calls traced inside it (used by
 benchmarks and tests to compare implementations inside whole models).
@@ -42,7 +46,7 @@ from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_ke
 from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_mask as splash_mask
 from jax.sharding import PartitionSpec as P
 
-from vggt_occ_jax.ops import backend
+from vggt_occ_jax.ops import backend, cpu_kernels
 
 # Bytes of fp32 logits per step. Forward: one head per step, ~12 MB (bf16 global attention at 3486 tokens: 72 ms
 # against 128 ms for all 6 heads in 8 MB steps; frame attention alike). Backward: all heads, 8 MB.
@@ -184,10 +188,36 @@ def _query_block(batch_heads: int, n: int, block_bytes: int) -> int:
 def attention_chunked(q: jax.Array, k: jax.Array, v: jax.Array, *, block: int | None = None) -> jax.Array:
   """Query-blocked exact attention; ``block`` queries per forward step (default: from _FWD_BLOCK_BYTES)."""
   b, n, h, _ = q.shape
-  qt, kt, vt = (x.transpose(2, 0, 1, 3) for x in (q, k, v))  # head-major [H, B, N, hd]
+  qt, kt, vt = map(_head_major, (q, k, v))
   fwd = min(block or _query_block(b, k.shape[1], _FWD_BLOCK_BYTES), n)
   bwd = min(_query_block(b * h, k.shape[1], _BWD_BLOCK_BYTES), n)
   return _blocked(qt, kt, vt, fwd, bwd).transpose(1, 2, 0, 3)
+
+
+def _head_major(x: jax.Array) -> jax.Array:
+  return x.transpose(2, 0, 1, 3)  # [B, N, H, hd] -> [H, B, N, hd]
+
+
+@jax.custom_vjp
+def attention_cpu(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+  """The CPU kernel on bf16 (AMX) or float32 (AVX-512) [B, N, heads, hd] (``ops/cpu_kernels.py``)."""
+  return cpu_kernels.attention(q, k, v)[0]
+
+
+def _cpu_fwd(q, k, v):
+  out, lse = cpu_kernels.attention(q, k, v)
+  return out, (q, k, v, out, lse)
+
+
+def _cpu_bwd(res, dout):
+  q, k, v, out, lse = res
+  b, _, h, _ = q.shape
+  block = min(_query_block(b * h, k.shape[1], _BWD_BLOCK_BYTES), q.shape[1])
+  heads = (*map(_head_major, (q, k, v, out)), jnp.swapaxes(lse, 0, 1))
+  return tuple(x.transpose(1, 2, 0, 3) for x in _blocked_bwd(None, block, heads, _head_major(dout)))
+
+
+attention_cpu.defvjp(_cpu_fwd, _cpu_bwd)
 
 
 SPLASH_BLOCK = 128  # splash_attention's default block sizes (query and key, forward and backward)
@@ -242,10 +272,11 @@ def _cudnn(q, k, v):
 
 
 _IMPLS = {'reference': attention_reference, 'chunked': attention_chunked, 'splash': attention_splash,
-          'cudnn': _cudnn}
+          'cudnn': _cudnn, 'cpu': attention_cpu}
 
 
 def attention(q: jax.Array, k: jax.Array, v: jax.Array, *, impl: str | None = None) -> jax.Array:
   """Attention on [B, N, heads, hd] inputs (fp32 or bf16); returns [B, N, heads, hd] in q.dtype."""
   impl = impl or _DEFAULT_IMPL.get()
-  return backend.run(impl, lambda platform: backend.attention_impl(platform, q.dtype), _IMPLS, q, k, v)
+  choose = lambda platform: backend.attention_impl(platform, q.dtype, q.shape[-1])
+  return backend.run(impl, choose, _IMPLS, q, k, v)

@@ -1,0 +1,158 @@
+"""CPU kernels as XLA FFI custom calls, built from ``ops/csrc`` with the machine's C++ compiler on first use.
+
+XLA:CPU has no fused attention for bf16: its best form (models/vggt/attention.py, 'chunked') runs at about
+half the speed of torch's CPU flash-attention kernel on the same cores. ``csrc/attention_cpu.cc`` is an AMX-BF16
+kernel (Intel Sapphire Rapids and later) that matches it.
+
+The shared library is compiled once per source / flag / jaxlib version into ``$VGGT_OCC_KERNEL_CACHE`` (default
+``~/.cache/vggt_occ_jax``; g++ or ``$CXX``, a few seconds) and registered with ``jax.ffi``. ``available()`` says
+whether this machine can run it, and why not: the CPU must report ``amx_bf16`` and ``avx512_bf16``, a compiler
+must exist, and ``VGGT_OCC_CPU_KERNELS=0`` turns the kernels off. ``ops/backend.py`` picks it only when available.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+log = logging.getLogger(__name__)
+
+CSRC = Path(__file__).parent / 'csrc'
+SOURCES = ('attention_cpu.cc', 'linear_cpu.cc')
+HEADERS = ('amx.h',)
+FLAGS = ('-O3', '-std=c++17', '-shared', '-fPIC', '-mavx512f', '-mavx512bw', '-mavx512dq', '-mavx512vl',
+         '-mavx512bf16', '-mamx-tile', '-mamx-bf16')
+CPU_FEATURES = ('amx_bf16', 'amx_tile', 'avx512_bf16')
+ATTENTION_TARGETS = {'bfloat16': 'vggt_occ_attention_bf16', 'float32': 'vggt_occ_attention_f32'}
+LINEAR_TARGET = 'vggt_occ_linear_bf16'
+
+
+class KernelUnavailable(RuntimeError):
+  """The CPU kernels cannot run on this machine (the message says why)."""
+
+
+@functools.cache
+def _cpu_flags() -> frozenset[str]:
+  try:
+    text = Path('/proc/cpuinfo').read_text()
+  except OSError:
+    return frozenset()
+  for line in text.splitlines():
+    if line.startswith('flags'):
+      return frozenset(line.split(':', 1)[1].split())
+  return frozenset()
+
+
+def _cache_dir() -> Path:
+  return Path(os.environ.get('VGGT_OCC_KERNEL_CACHE') or Path.home() / '.cache' / 'vggt_occ_jax')
+
+
+def _compiler() -> str | None:
+  return shutil.which(os.environ.get('CXX', 'g++'))
+
+
+def build() -> Path:
+  """Compiles ``csrc`` into one shared library (if not cached) -> its path. Raises KernelUnavailable on failure."""
+  compiler = _compiler()
+  if compiler is None:
+    raise KernelUnavailable(f"no C++ compiler ({os.environ.get('CXX', 'g++')!r} not on PATH; set CXX)")
+  include = jax.ffi.include_dir()
+  digest = hashlib.sha256(' '.join(FLAGS).encode() + jax.__version__.encode())
+  for name in SOURCES + HEADERS:
+    digest.update((CSRC / name).read_bytes())
+  target = _cache_dir() / f'vggt_occ_cpu-{digest.hexdigest()[:16]}.so'
+  if target.exists():
+    return target
+  target.parent.mkdir(parents=True, exist_ok=True)
+  with tempfile.TemporaryDirectory(dir=target.parent) as tmp:
+    partial = Path(tmp) / target.name
+    cmd = [compiler, *FLAGS, '-w', f'-I{include}', *(str(CSRC / name) for name in SOURCES), '-o', str(partial)]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    if done.returncode != 0:
+      raise KernelUnavailable(f'compiling {CSRC} failed ({" ".join(cmd)}):\n{done.stderr[-4000:]}')
+    os.replace(partial, target)  # atomic: concurrent builders (test workers) never load a partial file
+  log.info('built %s', target)
+  return target
+
+
+@functools.cache
+def _registered() -> str | None:
+  """Builds, loads and registers the kernels once per process -> None, or why that failed (logged once)."""
+  missing = [f for f in CPU_FEATURES if f not in _cpu_flags()]
+  if missing:
+    reason = f'the CPU lacks {", ".join(missing)}'
+  else:
+    try:
+      lib = ctypes.cdll.LoadLibrary(str(build()))
+    except (KernelUnavailable, OSError) as e:
+      reason = str(e)
+    else:
+      symbols = {ATTENTION_TARGETS['bfloat16']: lib.AttentionBf16, ATTENTION_TARGETS['float32']: lib.AttentionF32,
+                 LINEAR_TARGET: lib.LinearBf16}
+      for target, symbol in symbols.items():
+        jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(symbol), platform='cpu')
+      return None
+  log.info('CPU kernels unavailable: %s', reason)
+  return reason
+
+
+def _unavailable() -> str | None:
+  """None if the CPU kernels run here, else why not."""
+  if os.environ.get('VGGT_OCC_CPU_KERNELS', '1') == '0':
+    return 'VGGT_OCC_CPU_KERNELS=0'
+  return _registered()
+
+
+def available() -> bool:
+  """Whether the CPU kernels run here (built and registered on the first call)."""
+  return _unavailable() is None
+
+
+def require() -> None:
+  """Raises KernelUnavailable (with the reason) unless the CPU kernels run here."""
+  reason = _unavailable()
+  if reason is not None:
+    raise KernelUnavailable(f'the AMX CPU kernels cannot run here: {reason}')
+
+
+def attention(q: jax.Array, k: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
+  """q [B, N, H, D], k / v [B, M, H, D], bf16 or float32, D % 32 == 0, D <= 256 -> (out [B, N, H, D] in q's dtype,
+  lse [B, H, N] float32): softmax(q k^T / sqrt(D)) v and the logsumexp of the scaled logits."""
+  require()
+  b, n, h, d = q.shape
+  if not supports_attention(q.dtype, d) or {x.dtype for x in (q, k, v)} != {q.dtype}:
+    raise ValueError(f'attention: expected bf16 or float32 q, k, v with a head dim that is a multiple of 32 up to '
+                     f'256, got {q.dtype} / {k.dtype} / {v.dtype}, head dim {d}')
+  out_types = (jax.ShapeDtypeStruct(q.shape, q.dtype), jax.ShapeDtypeStruct((b, h, n), jnp.float32))
+  target = ATTENTION_TARGETS[jnp.dtype(q.dtype).name]
+  return jax.ffi.ffi_call(target, out_types, vmap_method='sequential')(q, k, v)
+
+
+def supports_attention(dtype, head_dim: int) -> bool:
+  """Whether ``attention`` takes inputs of ``dtype`` and ``head_dim`` (it does not check the machine)."""
+  return jnp.dtype(dtype).name in ATTENTION_TARGETS and head_dim % 32 == 0 and head_dim <= 256
+
+
+def linear_bf16(x: jax.Array, w: jax.Array, bias: jax.Array) -> jax.Array:
+  """x [M, K], w [K, N], bias [N] bf16, K and N multiples of 32 -> bf16(x w + bias) [M, N] (float32 accumulation)."""
+  require()
+  if not supports_linear(x.dtype, *w.shape) or {a.dtype for a in (x, w, bias)} != {x.dtype} or x.ndim != 2:
+    raise ValueError(f'linear_bf16: expected bf16 x [M, K], w [K, N], bias [N] with K, N multiples of 32, got '
+                     f'{x.dtype}{list(x.shape)}, {w.dtype}{list(w.shape)}, {bias.dtype}{list(bias.shape)}')
+  out_type = jax.ShapeDtypeStruct((x.shape[0], w.shape[1]), x.dtype)
+  return jax.ffi.ffi_call(LINEAR_TARGET, out_type, vmap_method='sequential')(x, w, bias)
+
+
+def supports_linear(dtype, k: int, n: int) -> bool:
+  """Whether ``linear_bf16`` takes a [K, N] weight of ``dtype`` (it does not check the machine)."""
+  return jnp.dtype(dtype) == jnp.bfloat16 and k % 32 == 0 and n % 32 == 0
