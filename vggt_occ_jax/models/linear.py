@@ -5,8 +5,8 @@ the result rounded to the compute dtype: with bf16 compute this is torch autocas
 it is also the fast form: a bf16 x bf16 -> f32 dot runs on AMX through YNNPACK (~1.5 TFLOP/s on 2 Xeon cores
 against ~0.25 for float32), while a bf16 -> bf16 dot is upcast to a float32 dot. With a float32 (or float64)
 policy these are ``nnx.Linear`` / ``nnx.Conv``. On CPUs with AMX-BF16 a bf16 Linear runs the AMX kernel of
-``ops/cpu_kernels.py`` instead of XLA's dot (the same numerics, 1.5-2.5x faster; ``ops/backend.py``). Same params (Linear kernel [in, out], Conv kernel
-[*window, in, out], bias [out]) in the policy's weight dtype.
+``ops/cpu_kernels.py`` instead of XLA's dot (the same numerics; its speed in ``ops/backend.py``). Same params
+(Linear kernel [in, out], Conv kernel [*window, in, out], bias [out]) in the policy's weight dtype.
 """
 
 import jax
