@@ -1,17 +1,20 @@
-// Exact scaled dot-product attention for x86 CPUs with AMX-BF16, an XLA FFI custom call.
+// Exact scaled dot-product attention for x86 CPUs, XLA FFI custom calls: bf16 on AMX-BF16, float32 on AVX-512.
 //
-// q [B, N, H, D], k / v [B, M, H, D] bf16 (channel-last, as models/vggt/attention.py passes them), D a multiple
-// of 32 up to 256 -> out [B, N, H, D] bf16, lse [B, H, N] float32 (logsumexp of the scaled logits, for the
-// VJP). Numerics follow torch's CPU flash-attention kernel under autocast: q k^T in bf16 with float32
+// q [B, N, H, D], k / v [B, M, H, D] (channel-last, as models/vggt/attention.py passes them), D a multiple of 32
+// up to 256 -> out [B, N, H, D] in the inputs' dtype, lse [B, H, N] float32 (logsumexp of the scaled logits, for
+// the VJP). bf16 numerics follow torch's CPU flash-attention kernel under autocast: q k^T in bf16 with float32
 // accumulation, the 1/sqrt(D) scale, max and exp in float32, the probabilities rounded to bf16 for the p v
 // matmul (float32 accumulation), the normalisation on the float32 output. The softmax sum (float32) adds the
 // rounded probabilities, those the p v matmul uses, as the chunked XLA loop's ones column does: on the
 // autocast_a fixture its worst layer error is 1.04x autocast's, 1.05x when summing the unrounded values.
 //
-// Work: first k and v of every (batch, head) are repacked into AMX's pair-interleaved B-operand tiles; then
+// float32: every step in float32 FMA, p v summed in chunks of keys.
+//
+// Work (bf16): first k and v of every (batch, head) are repacked into AMX's pair-interleaved B-operand tiles; then
 // each item, 32 queries of one (batch, head), computes its [32, M] float32 logits with AMX, the softmax with
-// AVX-512 in place (the whole key range at once, no online rescaling), and p v with AMX. Items run on XLA's
-// intra-op thread pool.
+// AVX-512 in place (the whole key range at once, no online rescaling), and p v with AMX. float32 alike with
+// 64-query items, k packed 16 keys per vector, register-blocked FMA loops. Items run on XLA's intra-op thread
+// pool.
 
 #include <algorithm>
 #include <cmath>
@@ -31,7 +34,8 @@ using vggt_occ::kTile;
 using vggt_occ::ParallelFor;
 using vggt_occ::RequestAmx;
 
-constexpr int kQueries = 32;  // queries per work item: two tile rows
+constexpr int kQueries = 32;     // queries per bf16 work item: two tile rows
+constexpr int kQueriesF32 = 64;  // queries per float32 work item: each k / v block loaded serves 64 queries
 constexpr int kKeys = 32;     // keys per step: two C tiles of logits, one k-chunk of the p v product
 constexpr int kMaxDim = 256;
 
@@ -62,7 +66,8 @@ struct Dims {
 inline __mmask16 Valid(int64_t j, int64_t keys) {
   return j + 16 <= keys ? 0xFFFF : (j < keys ? static_cast<__mmask16>((1u << (keys - j)) - 1) : 0);
 }
-// The softmax of rows [0, rows) of logits [32, keys_padded] (keys beyond d.keys ignored): e = exp(scale s - max)
+
+// The softmax of rows [0, rows) of logits [., keys_padded] (keys beyond d.keys ignored): e = exp(scale s - max)
 // in float32, stored as bf16 into probs (padded keys 0) when Prob is uint16_t, else in place of the logits.
 // sums[m] = the float32 sum of the stored values, lse[m] = scale max + log(sum). Later rows are left as they are
 // (the matmuls run them; their outputs are dropped).
@@ -131,17 +136,17 @@ void PackValues(const uint16_t* v, const Dims& d, uint16_t* out) {
   }
 }
 
-// Per-thread scratch of one item: logits [32, keys_padded] float32 (the float32 kernel's probabilities in
+// Per-thread scratch of one item: logits [queries per item, keys_padded] float32 (the float32 kernel's probabilities in
 // place), the bf16 kernel's probabilities, the query block [32, dim], the output block [32, dim] float32.
 struct Scratch {
   std::vector<float> logits;
   std::vector<uint16_t> probs;  // bf16 kernel only
   alignas(64) uint16_t q[kQueries * kMaxDim];
-  alignas(64) float qf[kQueries * kMaxDim];  // float32 kernel only
-  alignas(64) float o[kQueries * kMaxDim];
+  alignas(64) float qf[kQueriesF32 * kMaxDim];  // float32 kernel only
+  alignas(64) float o[kQueriesF32 * kMaxDim];
 };
 
-// One item: queries [q0, q0 + 32) of one (batch, head).
+// The bf16 kernel's item: queries [q0, q0 + 32) of one (batch, head), k and v packed by PackKeys / PackValues.
 void AttendBlock(const uint16_t* q, const uint32_t* kp, const uint16_t* vp, const Dims& d, int64_t q0,
                  uint16_t* out, float* lse, Scratch& s) {
   const int64_t kpad = d.keys_padded(), chunks = d.dim / 32, blocks = d.dim / kTile;
@@ -210,47 +215,42 @@ void PackKeysF32(const float* k, const Dims& d, float* out) {
   }
 }
 
-// o[rows r0..r0+4) x dims [c0, c0 + 16 W) = p v over the valid keys, register-blocked: 4 rows x W vectors.
-// Summed in chunks of kSumChunk keys added into o, so float32 rounding grows with kSumChunk + keys / kSumChunk
-// rather than with the key count (3486 in the bench config's global attention).
+// o[rows r0..r0+4) x dims [c0, c0 + 16 W) += p v over keys [j0, j1), register-blocked: 4 rows x W vectors.
 template <int W>
-void ProbsTimesValues(const float* probs, const float* v, const Dims& d, int64_t r0, int64_t c0, float* o) {
-  constexpr int64_t kSumChunk = 128;
+void ProbsTimesValues(const float* probs, const float* v, const Dims& d, int64_t r0, int64_t c0, int64_t j0,
+                      int64_t j1, float* o) {
   const int64_t kpad = d.keys_padded(), stride = d.heads * d.dim;
-  for (int r = 0; r < 4; ++r) std::memset(o + (r0 + r) * d.dim + c0, 0, sizeof(float) * 16 * W);
-  for (int64_t j0 = 0; j0 < d.keys; j0 += kSumChunk) {
-    __m512 acc[4][W];
-    for (auto& row : acc) for (auto& x : row) x = _mm512_setzero_ps();
-    for (int64_t j = j0; j < std::min(d.keys, j0 + kSumChunk); ++j) {
-      __m512 vv[W];
-      for (int w = 0; w < W; ++w) vv[w] = _mm512_loadu_ps(v + j * stride + c0 + 16 * w);
-      for (int r = 0; r < 4; ++r) {
-        const __m512 p = _mm512_set1_ps(probs[(r0 + r) * kpad + j]);
-        for (int w = 0; w < W; ++w) acc[r][w] = _mm512_fmadd_ps(p, vv[w], acc[r][w]);
-      }
-    }
+  __m512 acc[4][W];
+  for (auto& row : acc) for (auto& x : row) x = _mm512_setzero_ps();
+  for (int64_t j = j0; j < j1; ++j) {
+    __m512 vv[W];
+    for (int w = 0; w < W; ++w) vv[w] = _mm512_loadu_ps(v + j * stride + c0 + 16 * w);
     for (int r = 0; r < 4; ++r) {
-      for (int w = 0; w < W; ++w) {
-        float* dst = o + (r0 + r) * d.dim + c0 + 16 * w;
-        _mm512_store_ps(dst, _mm512_add_ps(_mm512_load_ps(dst), acc[r][w]));
-      }
+      const __m512 p = _mm512_set1_ps(probs[(r0 + r) * kpad + j]);
+      for (int w = 0; w < W; ++w) acc[r][w] = _mm512_fmadd_ps(p, vv[w], acc[r][w]);
+    }
+  }
+  for (int r = 0; r < 4; ++r) {
+    for (int w = 0; w < W; ++w) {
+      float* dst = o + (r0 + r) * d.dim + c0 + 16 * w;
+      _mm512_store_ps(dst, _mm512_add_ps(_mm512_load_ps(dst), acc[r][w]));
     }
   }
 }
 
-// The float32 kernel's item: queries [q0, q0 + 32) of one (batch, head), k packed by PackKeysF32, v as given.
+// The float32 kernel's item: queries [q0, q0 + 64) of one (batch, head), k packed by PackKeysF32, v as given.
 // Logits register-blocked 8 queries x 32 keys, softmax in place, p v 4 queries x 64 dims; all float32 FMA.
 void AttendBlockF32(const float* q, const float* kt, const float* v, const Dims& d, int64_t q0, float* out,
                     float* lse, Scratch& s) {
-  const int64_t kpad = d.keys_padded(), rows = std::min<int64_t>(kQueries, d.queries - q0);
-  std::memset(s.qf, 0, sizeof(float) * kQueries * d.dim);
+  const int64_t kpad = d.keys_padded(), rows = std::min<int64_t>(kQueriesF32, d.queries - q0);
+  std::memset(s.qf, 0, sizeof(float) * kQueriesF32 * d.dim);
   for (int64_t m = 0; m < rows; ++m) std::memcpy(s.qf + m * d.dim, q + (q0 + m) * d.heads * d.dim, 4 * d.dim);
-  s.logits.resize(kQueries * kpad);
+  s.logits.resize(kQueriesF32 * kpad);
   float* logits = s.logits.data();
-  for (int64_t g = 0; g < rows; g += 8) {
-    for (int64_t kb = 0; kb < kpad / kKeys; ++kb) {
-      const float* k0 = kt + 2 * kb * d.dim * kTile;
-      const float* k1 = k0 + d.dim * kTile;
+  for (int64_t kb = 0; kb < kpad / kKeys; ++kb) {  // each 32 keys' 8 KB (dim 64) stays in L1 for every query
+    const float* k0 = kt + 2 * kb * d.dim * kTile;
+    const float* k1 = k0 + d.dim * kTile;
+    for (int64_t g = 0; g < rows; g += 8) {
       __m512 acc[8][2];
       for (auto& row : acc) row[0] = row[1] = _mm512_setzero_ps();
       for (int64_t c = 0; c < d.dim; ++c) {
@@ -267,17 +267,26 @@ void AttendBlockF32(const float* q, const float* kt, const float* v, const Dims&
       }
     }
   }
-  float sums[kQueries];
+  float sums[kQueriesF32];
   SoftmaxRows(logits, d, 1.0f / std::sqrt(static_cast<float>(d.dim)), rows, logits, sums, lse + q0);
-  for (int64_t g = 0; g < rows; g += 4) {
-    int64_t c0 = 0;
-    for (; c0 + 64 <= d.dim; c0 += 64) ProbsTimesValues<4>(logits, v, d, g, c0, s.o);
-    if (c0 < d.dim) ProbsTimesValues<2>(logits, v, d, g, c0, s.o);
+  // p v in chunks of kValueChunk keys (32 KB of v at dim 64, kept in L1 for every query), each chunk's sum added
+  // into o: float32 rounding also grows with kValueChunk + keys / kValueChunk rather than with the key count.
+  constexpr int64_t kValueChunk = 128;
+  std::memset(s.o, 0, sizeof(float) * kQueriesF32 * d.dim);
+  for (int64_t j0 = 0; j0 < d.keys; j0 += kValueChunk) {
+    const int64_t j1 = std::min(d.keys, j0 + kValueChunk);
+    for (int64_t g = 0; g < rows; g += 4) {
+      int64_t c0 = 0;
+      for (; c0 + 64 <= d.dim; c0 += 64) ProbsTimesValues<4>(logits, v, d, g, c0, j0, j1, s.o);
+      if (c0 < d.dim) ProbsTimesValues<2>(logits, v, d, g, c0, j0, j1, s.o);
+    }
   }
   for (int64_t m = 0; m < rows; ++m) {
     const __m512 inv = _mm512_set1_ps(1.0f / sums[m]);
     float* orow = out + (q0 + m) * d.heads * d.dim;
-    for (int64_t j = 0; j < d.dim; j += 16) _mm512_storeu_ps(orow + j, _mm512_mul_ps(_mm512_load_ps(s.o + m * d.dim + j), inv));
+    for (int64_t j = 0; j < d.dim; j += 16) {
+      _mm512_storeu_ps(orow + j, _mm512_mul_ps(_mm512_load_ps(s.o + m * d.dim + j), inv));
+    }
   }
 }
 
@@ -339,14 +348,14 @@ ffi::Error AttentionF32Impl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::
     const int64_t b = i / d.heads, h = i % d.heads;
     PackKeysF32(k.typed_data() + (b * d.keys * d.heads + h) * d.dim, d, kpack.data() + i * packed);
   });
-  const int64_t qblocks = (d.queries + kQueries - 1) / kQueries;
+  const int64_t qblocks = (d.queries + kQueriesF32 - 1) / kQueriesF32;
   ParallelFor(pool, pairs * qblocks, [&](int64_t item) {
     thread_local std::unique_ptr<Scratch> scratch = std::make_unique<Scratch>();
     const int64_t i = item / qblocks, b = i / d.heads, h = i % d.heads;
     const int64_t offset = (b * d.queries * d.heads + h) * d.dim;
-    AttendBlockF32(q.typed_data() + offset, kpack.data() + i * packed, v.typed_data() + (b * d.keys * d.heads + h) * d.dim,
-                   d, (item % qblocks) * kQueries, out->typed_data() + offset, lse->typed_data() + i * d.queries,
-                   *scratch);
+    const float* vp = v.typed_data() + (b * d.keys * d.heads + h) * d.dim;
+    AttendBlockF32(q.typed_data() + offset, kpack.data() + i * packed, vp, d, (item % qblocks) * kQueriesF32,
+                   out->typed_data() + offset, lse->typed_data() + i * d.queries, *scratch);
   });
   return ffi::Error::Success();
 }
