@@ -95,7 +95,8 @@ ffi::Error LinearBf16Impl(ffi::ThreadPool pool, ffi::Buffer<ffi::BF16> x, ffi::B
   ParallelFor(pool, n / kTile, [&](int64_t nb) { PackColumns(wptr, k, n, nb, wpack.data() + nb * k * kTile); });
   const int64_t row_blocks = (m + kRows - 1) / kRows, col_blocks = (n + kCols - 1) / kCols;
   ParallelFor(pool, row_blocks * col_blocks, [&](int64_t item) {
-    const int64_t m0 = (item / col_blocks) * kRows, n0 = (item % col_blocks) * kCols;
+    // column-block major: consecutive items share one w panel (256 columns, 512 KB at K 1024) in L2
+    const int64_t m0 = (item % row_blocks) * kRows, n0 = (item / row_blocks) * kCols;
     const int64_t rows = std::min<int64_t>(kRows, m - m0), cols = std::min<int64_t>(kCols, n - n0);
     if (rows == kRows) {
       Block(xp + m0 * k, k, wpack.data(), bp, k, n, rows, n0, cols, yp + m0 * n);
