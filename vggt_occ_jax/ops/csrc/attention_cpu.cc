@@ -5,8 +5,9 @@
 // the VJP). bf16 numerics follow torch's CPU flash-attention kernel under autocast: q k^T in bf16 with float32
 // accumulation, the 1/sqrt(D) scale, max and exp in float32, the probabilities rounded to bf16 for the p v
 // matmul (float32 accumulation), the normalisation on the float32 output. The softmax sum (float32) adds the
-// rounded probabilities, those the p v matmul uses, as the chunked XLA loop's ones column does: on the
-// autocast_a fixture its worst layer error is 1.04x autocast's, 1.05x when summing the unrounded values.
+// rounded probabilities, those the p v matmul uses, as the chunked XLA loop's ones column does (autocast_a
+// fixture, worst layer error against autocast's: 1.04x, 1.05x summing the unrounded values; 0.99x since the exp
+// became degree 5, which moves which probabilities round up).
 //
 // float32: every step in float32 FMA, p v summed in chunks of keys.
 //
@@ -39,16 +40,23 @@ constexpr int kQueriesF32 = 64;  // queries per float32 work item: each k / v bl
 constexpr int kKeys = 32;     // keys per step: two C tiles of logits, one k-chunk of the p v product
 constexpr int kMaxDim = 256;
 
-// e^x for x <= 0 (float32, ~1 ulp): x = n ln2 + r, |r| <= ln2 / 2, e^r by its degree-7 Taylor polynomial.
+// e^x for x <= 0: x = n ln2 + r, |r| <= ln2 / 2, e^r by its Taylor polynomial of degree `Degree`: 7 keeps
+// float32 (~1 ulp; truncation 5e-9 relative), 5 suffices for probabilities rounded to bf16 (2.4e-6 against the
+// rounding's 2^-9 = 2e-3).
+template <int Degree>
 inline __m512 Exp(__m512 x) {
+  static_assert(Degree == 5 || Degree == 7);
   x = _mm512_max_ps(x, _mm512_set1_ps(-87.0f));
   const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504f)),
                                         _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
   __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
   r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
-  __m512 p = _mm512_set1_ps(1.0f / 5040);
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 720));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 120));
+  __m512 p = _mm512_set1_ps(1.0f / 120);
+  if constexpr (Degree == 7) {
+    p = _mm512_set1_ps(1.0f / 5040);
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 720));
+    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 120));
+  }
   p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 24));
   p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 6));
   p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
@@ -79,14 +87,14 @@ void SoftmaxRows(float* logits, const Dims& d, float scale, int64_t rows, Prob* 
     float* row = logits + m * kpad;
     Prob* prow = probs + m * kpad;
     __m512 vmax = _mm512_set1_ps(-INFINITY);
-    for (int64_t j = 0; j < kpad; j += 16) {
-      vmax = _mm512_mask_max_ps(vmax, Valid(j, d.keys), vmax, _mm512_mul_ps(_mm512_loadu_ps(row + j), vscale));
-    }
-    const float mx = _mm512_reduce_max_ps(vmax);
+    for (int64_t j = 0; j < kpad; j += 16) vmax = _mm512_mask_max_ps(vmax, Valid(j, d.keys), vmax, _mm512_loadu_ps(row + j));
+    const float mx = _mm512_reduce_max_ps(vmax) * scale;  // = the max of the scaled logits (rounding is monotonic)
     const __m512 vmx = _mm512_set1_ps(mx);
     __m512 vsum = _mm512_setzero_ps();
     for (int64_t j = 0; j < kpad; j += 16) {
-      __m512 e = _mm512_maskz_mov_ps(Valid(j, d.keys), Exp(_mm512_fmsub_ps(_mm512_loadu_ps(row + j), vscale, vmx)));
+      constexpr int kDegree = sizeof(Prob) == 2 ? 5 : 7;
+      __m512 e = _mm512_fmsub_ps(_mm512_loadu_ps(row + j), vscale, vmx);
+      e = _mm512_maskz_mov_ps(Valid(j, d.keys), Exp<kDegree>(e));
       if constexpr (sizeof(Prob) == 2) {
         const __m256bh eb = _mm512_cvtneps_pbh(e);
         e = _mm512_cvtpbh_ps(eb);
