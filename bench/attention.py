@@ -1,10 +1,11 @@
 """Attention and whole-block micro-benchmark at the section-10 sizes, JAX impls beside torch (same load).
 
 Sizes (embed 384, 6 heads, hd 64): frame/DINO attention [6, 581, 6, 64], global attention [1, 3486, 6, 64].
-For each size and dtype: every JAX attention impl (plus chunked block sizes), torch's fused SDPA (2 threads),
-and one transformer block (LN, qkv, qk-norm, RoPE for the aggregator kinds, attention, proj, LayerScale, MLP)
-in JAX (`layers.Block`) and in torch (equivalent nn modules + SDPA). Timings: min and median wall seconds of
---runs after 2 warm-ups, and median process CPU seconds (less sensitive to other jobs on a shared machine).
+For each size and dtype: every JAX attention impl (plus chunked block sizes; 'cpu' where the CPU kernels run),
+torch's fused SDPA (2 threads), and one transformer block (LN, qkv, qk-norm, RoPE for the aggregator kinds,
+attention, proj, LayerScale, MLP) in JAX (`layers.Block`) and in torch (equivalent nn modules + SDPA). Timings:
+min and median wall seconds of --runs after 2 warm-ups, and median process CPU seconds (less sensitive to other
+jobs on a shared machine).
 Estimated encoder time = 12 DINO + 8 frame + 8 global blocks. Prints one JSON object.
 
   python bench/attention.py [--runs 5] [--dtypes float32,bfloat16] [--no-torch] [--no-blocks]
@@ -35,12 +36,15 @@ def jax_attention(dtype_name, runs):
   import jax.numpy as jnp
 
   from vggt_occ_jax.models.vggt import attention as attn
+  from vggt_occ_jax.ops import cpu_kernels
 
   dtype = jnp.dtype(dtype_name)
   impls = {'reference': attn.attention_reference, 'chunked': attn.attention_chunked,
            'xla_dpa': lambda q, k, v: jax.nn.dot_product_attention(q, k, v)}
   for blk in (64, 128, 256, 512):
     impls[f'chunked_{blk}'] = lambda q, k, v, blk=blk: attn.attention_chunked(q, k, v, block=blk)
+  if cpu_kernels.available():  # the AMX / AVX-512 kernel (ops/cpu_kernels.py)
+    impls['cpu'] = attn.attention_cpu
   out = {}
   for kind, (b, n) in SIZES.items():
     q, k, v = (jax.random.normal(kk, (b, n, HEADS, HD), jnp.float32).astype(dtype)

@@ -8,7 +8,9 @@ thunks run on that core too), bf16 as the two precision paths run them:
 - ``gelu``: exact (erf) GELU of the bf16 fc1 output, computed in float32, rounded to bf16 (JAX: the policy's
   to_float / layers.gelu / cast; torch: F.gelu on bf16, which computes in float32 inside);
 - ``attention``: the bench config's global attention, q, k, v bf16 [1, 3486, 6, 64] (JAX: models/vggt/
-  attention.py 'chunked', the CPU choice; torch: F.scaled_dot_product_attention).
+  attention.py 'chunked'; torch: F.scaled_dot_product_attention).
+Where the CPU kernels run (ops/cpu_kernels.py, AMX), also ``fc1_kernel`` and ``attention_kernel``: the same ops
+through them (what the CPU dispatch picks there), against the same torch ops.
 Each side runs in its own subprocess pinned to the same core. Prints one JSON object: per op the median of
 ``--runs`` timed calls after 2 warm-ups, in ms, and torch / JAX time (> 1: JAX faster).
 
@@ -48,6 +50,7 @@ def jax_ops(runs: int) -> dict:
 
   from vggt_occ_jax.models.vggt import attention as attention_lib
   from vggt_occ_jax.models.vggt import layers
+  from vggt_occ_jax.ops import cpu_kernels
 
   a = {k: jnp.asarray(v, jnp.bfloat16) for k, v in _inputs().items()}
   fc1 = jax.jit(lambda x, w: jax.lax.dot_general(x, w, (((1,), (0,)), ((), ())),
@@ -55,9 +58,15 @@ def jax_ops(runs: int) -> dict:
   gelu = jax.jit(lambda h: layers.gelu(h.astype(jnp.float32)).astype(jnp.bfloat16))
   attn = jax.jit(lambda q, k, v: attention_lib.attention(q, k, v, impl='chunked'))
   q, k, v = a['qkv']
-  return dict(fc1=_median_ms(lambda: jax.block_until_ready(fc1(a['x'], a['w'])), runs),
-              gelu=_median_ms(lambda: jax.block_until_ready(gelu(a['h'])), runs),
-              attention=_median_ms(lambda: jax.block_until_ready(attn(q, k, v)), runs))
+  out = dict(fc1=_median_ms(lambda: jax.block_until_ready(fc1(a['x'], a['w'])), runs),
+             gelu=_median_ms(lambda: jax.block_until_ready(gelu(a['h'])), runs),
+             attention=_median_ms(lambda: jax.block_until_ready(attn(q, k, v)), runs))
+  if cpu_kernels.available():  # the kernels the CPU dispatch picks on AMX machines (ops/cpu_kernels.py)
+    zero = jnp.zeros((HIDDEN,), jnp.bfloat16)
+    fc1_kernel, attn_kernel = jax.jit(cpu_kernels.linear_bf16), jax.jit(attention_lib.attention_cpu)
+    out['fc1_kernel'] = _median_ms(lambda: jax.block_until_ready(fc1_kernel(a['x'], a['w'], zero)), runs)
+    out['attention_kernel'] = _median_ms(lambda: jax.block_until_ready(attn_kernel(q, k, v)), runs)
+  return out
 
 
 def torch_ops(runs: int) -> dict:
@@ -92,7 +101,8 @@ def main():
     sides[side] = json.loads(out.stdout.strip().splitlines()[-1])
   print(json.dumps({
     'bench': 'cpu_ops', 'shapes': dict(tokens=TOKENS, width=WIDTH, hidden=HIDDEN, heads=HEADS), 'runs': args.runs,
-    'ms': sides, 'torch_over_jax_time': {op: sides['torch'][op] / sides['jax'][op] for op in sides['jax']},
+    'ms': sides,
+    'torch_over_jax_time': {op: sides['torch'][op.removesuffix('_kernel')] / ms for op, ms in sides['jax'].items()},
     'loadavg_before': load_before, 'loadavg_after': os.getloadavg(), 'machine': machine.describe(),
   }, indent=1))
 

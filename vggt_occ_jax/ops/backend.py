@@ -22,7 +22,23 @@ CPU times are the benchmarks' medians on 2 cores.
   (it keeps no padded copies) but it is a sequential ``lax.map`` of (head, query block) steps, not a fused
   kernel. float64 (tests only; TPUs have none) takes the chunked loop.
   GPU: cuDNN's fused attention for fp16 / bf16 (what it supports), the chunked loop for fp32.
-  CPU: the chunked loop (bench/attention.py: ~5x the reference's speed at 3486 tokens, bf16).
+  CPU: the kernel of ops/cpu_kernels.py ('cpu': AMX for bf16, AVX-512 for float32; head dim a multiple of 32)
+  where the CPU has AMX-BF16 and it builds, else the chunked loop (~5x the reference's speed at 3486 tokens,
+  bf16). bench/attention.py, the bench config's shapes, 2 cores, one run (2026-12-20 06:09 UTC, load 1.1-1.7),
+  median ms, kernel / chunked loop / torch's F.scaled_dot_product_attention (2 threads; bf16: autocast's):
+
+    | | global, 3486 tokens x 6 heads | frame, 6 x 581 tokens x 6 heads |
+    |---|---|---|
+    | bf16 | 28.5 / 70.6 / 32.2 | 7.2 / 29.1 / 7.2 |
+    | float32 | 95.9 / 161.8 / 99.3 | 20.3 / 45.3 / 17.9 |
+
+- bf16 Linear layers (models/linear.py): on CPUs with AMX-BF16 the kernel of ops/cpu_kernels.py ('amx'), else
+  XLA's bf16 x bf16 -> f32 dot ('xla'; on XLA:CPU through YNNPACK). Same numerics (one bf16 rounding of a float32
+  sum, bias added in float32; VJP through XLA's dots). bench/linear.py, 2 cores, one run (2026-12-20 06:12 UTC,
+  load 1.0-1.4), median ms, kernel / XLA / torch's F.linear on bf16 (oneDNN, 2 threads): bench config qkv
+  [3486, 384] x [384, 1152] 3.7 / 4.4 / 1.8, fc1 x [384, 1536] 3.9 / 7.3 / 2.9, fc2 [3486, 1536] x [1536, 384]
+  3.4 / 4.5 / 2.9, proj 1.2 / 1.9 / 0.7; VGGT-1B fc1 [7806, 1024] x [1024, 4096] 69 / 123 / 48, fc2 48 / 81 / 37.
+  The kernel beats XLA's dot everywhere and loses to oneDNN by 1.2-2x (the rest of the forward makes up for it).
 
 - depthwise 3x3x3 conv (models/occ/blocks.py), bench/backend_kernels.py, fp32, temp MiB forward / fwd+bwd:
 

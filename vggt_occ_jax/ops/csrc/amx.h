@@ -4,6 +4,7 @@
 #define VGGT_OCC_AMX_H_
 
 #include <immintrin.h>
+#include <sched.h>
 #include <sys/syscall.h>
 #include <unistd.h>
 
@@ -72,7 +73,10 @@ void ParallelFor(xla::ffi::ThreadPool& pool, int64_t total, const Body& body) {
   auto shared = std::make_shared<Shared>();
   shared->total = total;
   shared->body = &body;
-  const int64_t helpers = std::min<int64_t>(pool.num_threads(), total) - 1;
+  // no more workers than the CPUs this process may run on: threads sharing a core swap AMX tile state
+  cpu_set_t cpus;
+  const int64_t allowed = sched_getaffinity(0, sizeof(cpus), &cpus) == 0 ? CPU_COUNT(&cpus) : pool.num_threads();
+  const int64_t helpers = std::min({pool.num_threads(), allowed, total}) - 1;
   for (int64_t t = 0; t < helpers; ++t) pool.Schedule([shared] { shared->Work(); });
   shared->Work();
   std::unique_lock<std::mutex> lock(shared->mu);
