@@ -134,3 +134,23 @@ def test_linear_layer_uses_kernel_with_xla_gradients(monkeypatch):
   np.testing.assert_allclose(value, value_xla, rtol=1e-2)
   for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(grads_xla)):
     np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))
+
+
+@AMX
+def test_kernel_results_keep_the_mesh():
+  """FFI results carry the inputs' mesh: the TPU program traced beside the CPU branch (splash attention's
+  shard_map) looks for it in the types of what the Linear layers return."""
+  mesh = jax.make_mesh((1,), ('data',), axis_types=(jax.sharding.AxisType.Auto,))
+  spec = lambda shape: jax.ShapeDtypeStruct(shape, jnp.bfloat16, sharding=jax.NamedSharding(mesh, jax.P()))
+  layer = linear.Linear(64, 96, policy=Policy.named('bfloat16'), rngs=nnx.Rngs(0))
+  graphdef, params = nnx.split(layer)
+  seen = []
+
+  def f(x, q):
+    y = nnx.merge(graphdef, params)(x)
+    out, lse = cpu_kernels.attention(q, q, q)
+    seen.extend(jax.typeof(a).sharding.mesh.empty for a in (y, out, lse))
+    return y
+
+  jax.jit(f).lower(spec((2, 7, 64)), spec((1, 16, 2, 32)))
+  assert seen == [False, False, False]

@@ -24,6 +24,8 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+from jax.sharding import NamedSharding
+from jax.sharding import PartitionSpec as P
 
 log = logging.getLogger(__name__)
 
@@ -125,6 +127,20 @@ def require() -> None:
     raise KernelUnavailable(f'the AMX CPU kernels cannot run here: {reason}')
 
 
+def _spec(x: jax.Array) -> P:
+  """x's partition spec, one entry per dim."""
+  spec = tuple(jax.typeof(x).sharding.spec)
+  return P(*spec, *(None,) * (x.ndim - len(spec)))
+
+
+def _result(x: jax.Array, shape, dtype, spec: P) -> jax.ShapeDtypeStruct:
+  """An FFI result type on x's mesh. Without one the results carry no mesh, and neither does anything computed
+  from them (``lax.platform_dependent`` takes its output type from the CPU branch): the Pallas TPU kernels that
+  look for the mesh to place their shard_map would find none in a TPU program traced beside this CPU branch."""
+  mesh = jax.typeof(x).sharding.mesh
+  return jax.ShapeDtypeStruct(shape, dtype, sharding=None if mesh.empty else NamedSharding(mesh, spec))
+
+
 def attention(q: jax.Array, k: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.Array]:
   """q [B, N, H, D], k / v [B, M, H, D], bf16 or float32, D % 32 == 0, D <= 256 -> (out [B, N, H, D] in q's dtype,
   lse [B, H, N] float32): softmax(q k^T / sqrt(D)) v and the logsumexp of the scaled logits."""
@@ -133,7 +149,8 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.
   if not supports_attention(q.dtype, d) or {x.dtype for x in (q, k, v)} != {q.dtype}:
     raise ValueError(f'attention: expected bf16 or float32 q, k, v with a head dim that is a multiple of 32 up to '
                      f'256, got {q.dtype} / {k.dtype} / {v.dtype}, head dim {d}')
-  out_types = (jax.ShapeDtypeStruct(q.shape, q.dtype), jax.ShapeDtypeStruct((b, h, n), jnp.float32))
+  spec = _spec(q)
+  out_types = (_result(q, q.shape, q.dtype, spec), _result(q, (b, h, n), jnp.float32, P(spec[0], spec[2], spec[1])))
   target = ATTENTION_TARGETS[jnp.dtype(q.dtype).name]
   return jax.ffi.ffi_call(target, out_types, vmap_method='sequential')(q, k, v)
 
@@ -149,7 +166,7 @@ def linear_bf16(x: jax.Array, w: jax.Array, bias: jax.Array) -> jax.Array:
   if not supports_linear(x.dtype, *w.shape) or {a.dtype for a in (x, w, bias)} != {x.dtype} or x.ndim != 2:
     raise ValueError(f'linear_bf16: expected bf16 x [M, K], w [K, N], bias [N] with K, N multiples of 32, got '
                      f'{x.dtype}{list(x.shape)}, {w.dtype}{list(w.shape)}, {bias.dtype}{list(bias.shape)}')
-  out_type = jax.ShapeDtypeStruct((x.shape[0], w.shape[1]), x.dtype)
+  out_type = _result(x, (x.shape[0], w.shape[1]), x.dtype, P(_spec(x)[0], None))
   return jax.ffi.ffi_call(LINEAR_TARGET, out_type, vmap_method='sequential')(x, w, bias)
 
 
