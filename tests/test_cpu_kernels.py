@@ -90,7 +90,7 @@ def test_dispatch_picks_the_kernel_only_where_it_runs(monkeypatch):
   assert backend.attention_impl('cpu', jnp.float64, 64) == 'chunked'
   assert backend.attention_impl('cpu', jnp.bfloat16, 16) == 'chunked'
   assert backend.attention_impl('tpu', jnp.bfloat16, 64) == 'splash'
-  assert backend.linear_impl('cpu') == ('amx' if here else 'xla') and backend.linear_impl('tpu') == 'xla'
+  assert backend.linear_impl('cpu') == ('cpu' if here else 'xla') and backend.linear_impl('tpu') == 'xla'
   monkeypatch.setenv('VGGT_OCC_CPU_KERNELS', '0')
   assert backend.attention_impl('cpu', jnp.bfloat16, 64) == 'chunked'
   assert backend.linear_impl('cpu') == 'xla'

@@ -29,19 +29,19 @@ def _xla_dense(x: jax.Array, w: jax.Array, b: jax.Array) -> jax.Array:
 
 
 @jax.custom_vjp
-def _amx_dense(x: jax.Array, w: jax.Array, b: jax.Array) -> jax.Array:
+def _cpu_dense(x: jax.Array, w: jax.Array, b: jax.Array) -> jax.Array:
   return cpu_kernels.linear_bf16(x, w, b)
 
 
-def _amx_dense_fwd(x, w, b):
+def _cpu_dense_fwd(x, w, b):
   return cpu_kernels.linear_bf16(x, w, b), (x, w, b)
 
 
-def _amx_dense_bwd(res, dy):
+def _cpu_dense_bwd(res, dy):
   return jax.vjp(_xla_dense, *res)[1](dy)  # the XLA form's VJP: the same function
 
 
-_amx_dense.defvjp(_amx_dense_fwd, _amx_dense_bwd)
+_cpu_dense.defvjp(_cpu_dense_fwd, _cpu_dense_bwd)
 
 
 class Linear(nnx.Linear):
@@ -56,12 +56,12 @@ class Linear(nnx.Linear):
     if out_sharding is not None or not cpu_kernels.supports_linear(self.dtype, k, n):
       return xla(x)
 
-    def amx(x):
+    def cpu(x):
       w = self.kernel[...].astype(self.dtype)
       b = self.bias[...].astype(self.dtype) if self.bias is not None else jnp.zeros((n,), self.dtype)
-      return _amx_dense(x.astype(self.dtype).reshape(-1, k), w, b).reshape(*x.shape[:-1], n)
+      return _cpu_dense(x.astype(self.dtype).reshape(-1, k), w, b).reshape(*x.shape[:-1], n)
 
-    return backend.dispatch(backend.linear_impl, {'amx': amx, 'xla': xla}, x)
+    return backend.dispatch(backend.linear_impl, {'cpu': cpu, 'xla': xla}, x)
 
 
 class Conv(nnx.Conv):

@@ -32,7 +32,7 @@ CPU times are the benchmarks' medians on 2 cores.
     | bf16 | 28.5 / 70.6 / 32.2 | 7.2 / 29.1 / 7.2 |
     | float32 | 95.9 / 161.8 / 99.3 | 20.3 / 45.3 / 17.9 |
 
-- bf16 Linear layers (models/linear.py): on CPUs with AMX-BF16 the kernel of ops/cpu_kernels.py ('amx'), else
+- bf16 Linear layers (models/linear.py): on CPUs with AMX-BF16 the kernel of ops/cpu_kernels.py ('cpu'), else
   XLA's bf16 x bf16 -> f32 dot ('xla'; on XLA:CPU through YNNPACK). Same numerics (one bf16 rounding of a float32
   sum, bias added in float32; VJP through XLA's dots). bench/linear.py, 2 cores, one run (2026-12-20 06:12 UTC,
   load 1.0-1.4), median ms, kernel / XLA / torch's F.linear on bf16 (oneDNN, 2 threads): bench config qkv
@@ -122,8 +122,8 @@ def run(impl: str, choose: Callable[[str], str], impls: Mapping[str, Callable], 
 
 
 def linear_impl(platform: str) -> str:
-  """models/linear.py's bf16 Linear (K, N multiples of 32): 'amx' (ops/cpu_kernels.py) | 'xla' (XLA's dot)."""
-  return 'amx' if platform == 'cpu' and cpu_kernels.available() else 'xla'
+  """models/linear.py's bf16 Linear (K, N multiples of 32): 'cpu' (ops/cpu_kernels.py) | 'xla' (XLA's dot)."""
+  return 'cpu' if platform == 'cpu' and cpu_kernels.available() else 'xla'
 
 
 def dwconv_impl(platform: str, channels: int) -> str:

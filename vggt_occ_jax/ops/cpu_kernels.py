@@ -1,13 +1,17 @@
 """CPU kernels as XLA FFI custom calls, built from ``ops/csrc`` with the machine's C++ compiler on first use.
 
-XLA:CPU has no fused attention for bf16: its best form (models/vggt/attention.py, 'chunked') runs at about
-half the speed of torch's CPU flash-attention kernel on the same cores. ``csrc/attention_cpu.cc`` is an AMX-BF16
-kernel (Intel Sapphire Rapids and later) that matches it.
+XLA:CPU has no fused attention (its best form, models/vggt/attention.py 'chunked', runs at about half the speed
+of torch's CPU flash-attention kernel on the same cores) and its bf16 dot is slower than oneDNN's. Here:
+- ``attention``: exact attention, bf16 on AMX tiles (``csrc/attention_cpu.cc``; the numerics of torch's CPU
+  flash attention under autocast) and float32 on AVX-512;
+- ``linear_bf16``: autocast's bf16 Linear on AMX tiles (``csrc/linear_cpu.cc``).
+All of them need a CPU with AMX-BF16 (Intel Sapphire Rapids and later): one library, one check.
 
-The shared library is compiled once per source / flag / jaxlib version into ``$VGGT_OCC_KERNEL_CACHE`` (default
+The shared library is compiled once per source / flag / jax version into ``$VGGT_OCC_KERNEL_CACHE`` (default
 ``~/.cache/vggt_occ_jax``; g++ or ``$CXX``, a few seconds) and registered with ``jax.ffi``. ``available()`` says
-whether this machine can run it, and why not: the CPU must report ``amx_bf16`` and ``avx512_bf16``, a compiler
-must exist, and ``VGGT_OCC_CPU_KERNELS=0`` turns the kernels off. ``ops/backend.py`` picks it only when available.
+whether this machine runs them: the CPU must report ``CPU_FEATURES``, a compiler must build them, and
+``VGGT_OCC_CPU_KERNELS=0`` turns them off; the reason they do not run is logged once (INFO). ``ops/backend.py``
+picks them only when available.
 """
 
 from __future__ import annotations

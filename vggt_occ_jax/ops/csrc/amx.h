@@ -49,16 +49,18 @@ inline bool RequestAmx() {
 
 // Runs body(i) for i in [0, total) on the caller and the pool's threads; returns when every item is done.
 // Tasks that start after the items ran out return at once, so the caller never waits for a task to start.
+// With `tiles`, each worker configures the AMX tiles first (after RequestAmx) and releases them at the end.
 template <typename Body>
-void ParallelFor(xla::ffi::ThreadPool& pool, int64_t total, const Body& body) {
+void ParallelFor(xla::ffi::ThreadPool& pool, int64_t total, const Body& body, bool tiles = true) {
   struct Shared {
     std::atomic<int64_t> next{0}, done{0};
     int64_t total = 0;
     const Body* body = nullptr;
+    bool tiles = true;
     std::mutex mu;
     std::condition_variable cv;
     void Work() {
-      ConfigureTiles();
+      if (tiles) ConfigureTiles();
       int64_t i;
       while ((i = next.fetch_add(1)) < total) {
         (*body)(i);
@@ -67,12 +69,13 @@ void ParallelFor(xla::ffi::ThreadPool& pool, int64_t total, const Body& body) {
           cv.notify_all();
         }
       }
-      _tile_release();
+      if (tiles) _tile_release();
     }
   };
   auto shared = std::make_shared<Shared>();
   shared->total = total;
   shared->body = &body;
+  shared->tiles = tiles;
   // no more workers than the CPUs this process may run on: threads sharing a core swap AMX tile state
   cpu_set_t cpus;
   const int64_t allowed = sched_getaffinity(0, sizeof(cpus), &cpus) == 0 ? CPU_COUNT(&cpus) : pool.num_threads();

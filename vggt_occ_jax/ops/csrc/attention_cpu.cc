@@ -87,7 +87,9 @@ void SoftmaxRows(float* logits, const Dims& d, float scale, int64_t rows, Prob* 
     float* row = logits + m * kpad;
     Prob* prow = probs + m * kpad;
     __m512 vmax = _mm512_set1_ps(-INFINITY);
-    for (int64_t j = 0; j < kpad; j += 16) vmax = _mm512_mask_max_ps(vmax, Valid(j, d.keys), vmax, _mm512_loadu_ps(row + j));
+    for (int64_t j = 0; j < kpad; j += 16) {
+      vmax = _mm512_mask_max_ps(vmax, Valid(j, d.keys), vmax, _mm512_loadu_ps(row + j));
+    }
     const float mx = _mm512_reduce_max_ps(vmax) * scale;  // = the max of the scaled logits (rounding is monotonic)
     const __m512 vmx = _mm512_set1_ps(mx);
     __m512 vsum = _mm512_setzero_ps();
@@ -332,7 +334,7 @@ ffi::Error AttentionBf16Impl(ffi::ThreadPool pool, ffi::Buffer<ffi::BF16> q, ffi
     const int64_t b = i / d.heads, h = i % d.heads, offset = (b * d.keys * d.heads + h) * d.dim;
     PackKeys(kptr + offset, d, reinterpret_cast<uint32_t*>(kpack.data() + i * packed));
     PackValues(vptr + offset, d, vpack.data() + i * packed);
-  });
+  }, /*tiles=*/false);
   const int64_t qblocks = (d.queries + kQueries - 1) / kQueries;
   ParallelFor(pool, pairs * qblocks, [&](int64_t item) {
     thread_local std::unique_ptr<Scratch> scratch = std::make_unique<Scratch>();
@@ -355,7 +357,7 @@ ffi::Error AttentionF32Impl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::
   ParallelFor(pool, pairs, [&](int64_t i) {
     const int64_t b = i / d.heads, h = i % d.heads;
     PackKeysF32(k.typed_data() + (b * d.keys * d.heads + h) * d.dim, d, kpack.data() + i * packed);
-  });
+  }, /*tiles=*/false);
   const int64_t qblocks = (d.queries + kQueriesF32 - 1) / kQueriesF32;
   ParallelFor(pool, pairs * qblocks, [&](int64_t item) {
     thread_local std::unique_ptr<Scratch> scratch = std::make_unique<Scratch>();
@@ -364,7 +366,7 @@ ffi::Error AttentionF32Impl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::
     const float* vp = v.typed_data() + (b * d.keys * d.heads + h) * d.dim;
     AttendBlockF32(q.typed_data() + offset, kpack.data() + i * packed, vp, d, (item % qblocks) * kQueriesF32,
                    out->typed_data() + offset, lse->typed_data() + i * d.queries, *scratch);
-  });
+  }, /*tiles=*/false);
   return ffi::Error::Success();
 }
 

@@ -92,7 +92,8 @@ ffi::Error LinearBf16Impl(ffi::ThreadPool pool, ffi::Buffer<ffi::BF16> x, ffi::B
   auto* yp = reinterpret_cast<uint16_t*>(y->typed_data());
 
   std::vector<uint16_t> wpack(k * n);
-  ParallelFor(pool, n / kTile, [&](int64_t nb) { PackColumns(wptr, k, n, nb, wpack.data() + nb * k * kTile); });
+  ParallelFor(pool, n / kTile, [&](int64_t nb) { PackColumns(wptr, k, n, nb, wpack.data() + nb * k * kTile); },
+              /*tiles=*/false);
   const int64_t row_blocks = (m + kRows - 1) / kRows, col_blocks = (n + kCols - 1) / kCols;
   ParallelFor(pool, row_blocks * col_blocks, [&](int64_t item) {
     // column-block major: consecutive items share one w panel (256 columns, 512 KB at K 1024) in L2
