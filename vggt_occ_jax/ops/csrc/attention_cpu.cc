@@ -146,8 +146,8 @@ void PackValues(const uint16_t* v, const Dims& d, uint16_t* out) {
   }
 }
 
-// Per-thread scratch of one item: logits [queries per item, keys_padded] float32 (the float32 kernel's probabilities in
-// place), the bf16 kernel's probabilities, the query block [32, dim], the output block [32, dim] float32.
+// Per-thread scratch of one item: logits [queries per item, keys_padded] float32 (the float32 kernel's
+// probabilities in place), the bf16 kernel's probabilities, the query block, the output block (float32).
 struct Scratch {
   std::vector<float> logits;
   std::vector<uint16_t> probs;  // bf16 kernel only
