@@ -29,15 +29,17 @@ constexpr int kCols = 256;    // columns of y per item (at most)
 // Columns [16 nb, 16 nb + 16) of w [K, N] -> K / 32 B tiles: row r of tile c holds rows 32 c + 2r and
 // 32 c + 2r + 1 of those columns, interleaved.
 void PackColumns(const uint16_t* w, int64_t k, int64_t n, int64_t nb, uint16_t* out) {
+  alignas(64) uint16_t lanes[32];  // lane 2j + e of a tile row takes word j of the even (e = 0) or odd row
+  for (int j = 0; j < 32; ++j) lanes[j] = static_cast<uint16_t>(j % 2 * kTile + j / 2);
+  const __m512i interleave = _mm512_load_si512(lanes);
   for (int64_t c = 0; c < k / 32; ++c) {
     uint16_t* tile = out + c * kTile * 32;
     for (int r = 0; r < kTile; ++r) {
       const uint16_t* even = w + (32 * c + 2 * r) * n + nb * kTile;
-      const uint16_t* odd = even + n;
-      for (int j = 0; j < kTile; ++j) {
-        tile[r * 32 + 2 * j] = even[j];
-        tile[r * 32 + 2 * j + 1] = odd[j];
-      }
+      const __m512i rows = _mm512_inserti64x4(
+          _mm512_castsi256_si512(_mm256_loadu_si256(reinterpret_cast<const __m256i*>(even))),
+          _mm256_loadu_si256(reinterpret_cast<const __m256i*>(even + n)), 1);
+      _mm512_storeu_si512(tile + r * 32, _mm512_permutexvar_epi16(interleave, rows));
     }
   }
 }
