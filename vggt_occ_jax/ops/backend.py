@@ -34,11 +34,11 @@ CPU times are the benchmarks' medians on 2 cores.
 
 - bf16 Linear layers (models/linear.py): on CPUs with AMX-BF16 the kernel of ops/cpu_kernels.py ('cpu'), else
   XLA's bf16 x bf16 -> f32 dot ('xla'; on XLA:CPU through YNNPACK). Same numerics (one bf16 rounding of a float32
-  sum, bias added in float32; VJP through XLA's dots). bench/linear.py, 2 cores, one run (2026-12-20 06:12 UTC,
-  load 1.0-1.4), median ms, kernel / XLA / torch's F.linear on bf16 (oneDNN, 2 threads): bench config qkv
-  [3486, 384] x [384, 1152] 3.7 / 4.4 / 1.8, fc1 x [384, 1536] 3.9 / 7.3 / 2.9, fc2 [3486, 1536] x [1536, 384]
-  3.4 / 4.5 / 2.9, proj 1.2 / 1.9 / 0.7; VGGT-1B fc1 [7806, 1024] x [1024, 4096] 69 / 123 / 48, fc2 48 / 81 / 37.
-  The kernel beats XLA's dot everywhere and loses to oneDNN by 1.2-2x (the rest of the forward makes up for it).
+  sum, bias added in float32; VJP through XLA's dots). bench/linear.py, 2 cores, one run (2026-12-20 06:57 UTC,
+  load 1.7-2.0), median ms, kernel / XLA / torch's F.linear on bf16 (oneDNN, 2 threads): bench config qkv
+  [3486, 384] x [384, 1152] 2.2 / 2.9 / 1.3, fc1 x [384, 1536] 2.7 / 4.2 / 1.8, fc2 [3486, 1536] x [1536, 384]
+  2.5 / 3.4 / 2.0, proj 0.9 / 1.2 / 0.4; VGGT-1B fc1 [7806, 1024] x [1024, 4096] 62 / 114 / 49, fc2 46 / 76 / 35.
+  The kernel beats XLA's dot everywhere and loses to oneDNN by 1.25-2.3x (the rest of the forward makes up for it).
 
 - depthwise 3x3x3 conv (models/occ/blocks.py), bench/backend_kernels.py, fp32, temp MiB forward / fwd+bwd:
 
