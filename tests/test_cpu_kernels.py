@@ -154,3 +154,17 @@ def test_kernel_results_keep_the_mesh():
 
   jax.jit(f).lower(spec((2, 7, 64)), spec((1, 16, 2, 32)))
   assert seen == [False, False, False]
+
+
+def test_kernel_sources_ship_with_the_package():
+  """A non-editable install builds from the installed package: every source and header must be package data."""
+  import fnmatch
+  import pathlib
+  import tomllib
+
+  pyproject = tomllib.loads((pathlib.Path(__file__).parents[1] / 'pyproject.toml').read_text())
+  patterns = pyproject['tool']['setuptools']['package-data']['vggt_occ_jax']
+  for name in cpu_kernels.SOURCES + cpu_kernels.HEADERS:
+    path = f'ops/csrc/{name}'
+    assert (cpu_kernels.CSRC / name).exists(), path
+    assert any(fnmatch.fnmatch(path, p) for p in patterns), f'{path} is not in package-data {patterns}'
