@@ -68,6 +68,9 @@ inline __m512 Exp(__m512 x) {
 struct Dims {
   int64_t batch, queries, keys, heads, dim;
   int64_t keys_padded() const { return (keys + kKeys - 1) / kKeys * kKeys; }
+  // where (batch, head) pair i = b * heads + h starts in q / out [B, N, H, D] and in k / v [B, M, H, D]
+  int64_t query_offset(int64_t i) const { return (i / heads * queries * heads + i % heads) * dim; }
+  int64_t key_offset(int64_t i) const { return (i / heads * keys * heads + i % heads) * dim; }
 };
 
 // Lanes of keys [j, j + 16) below `keys`.
@@ -331,15 +334,13 @@ ffi::Error AttentionBf16Impl(ffi::ThreadPool pool, ffi::Buffer<ffi::BF16> q, ffi
   const int64_t pairs = d.batch * d.heads, packed = d.keys_padded() * d.dim;
   std::vector<uint16_t> kpack(pairs * packed), vpack(pairs * packed);
   ParallelFor(pool, pairs, [&](int64_t i) {
-    const int64_t b = i / d.heads, h = i % d.heads, offset = (b * d.keys * d.heads + h) * d.dim;
-    PackKeys(kptr + offset, d, reinterpret_cast<uint32_t*>(kpack.data() + i * packed));
-    PackValues(vptr + offset, d, vpack.data() + i * packed);
+    PackKeys(kptr + d.key_offset(i), d, reinterpret_cast<uint32_t*>(kpack.data() + i * packed));
+    PackValues(vptr + d.key_offset(i), d, vpack.data() + i * packed);
   }, /*tiles=*/false);
   const int64_t qblocks = (d.queries + kQueries - 1) / kQueries;
   ParallelFor(pool, pairs * qblocks, [&](int64_t item) {
     thread_local std::unique_ptr<Scratch> scratch = std::make_unique<Scratch>();
-    const int64_t i = item / qblocks, b = i / d.heads, h = i % d.heads;
-    const int64_t offset = (b * d.queries * d.heads + h) * d.dim;
+    const int64_t i = item / qblocks, offset = d.query_offset(i);
     AttendBlock(qp + offset, reinterpret_cast<const uint32_t*>(kpack.data() + i * packed), vpack.data() + i * packed,
                 d, (item % qblocks) * kQueries, op + offset, lp + i * d.queries, *scratch);
   });
@@ -355,37 +356,33 @@ ffi::Error AttentionF32Impl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> q, ffi::
   const int64_t pairs = d.batch * d.heads, packed = d.keys_padded() * d.dim;
   std::vector<float> kpack(pairs * packed);
   ParallelFor(pool, pairs, [&](int64_t i) {
-    const int64_t b = i / d.heads, h = i % d.heads;
-    PackKeysF32(k.typed_data() + (b * d.keys * d.heads + h) * d.dim, d, kpack.data() + i * packed);
+    PackKeysF32(k.typed_data() + d.key_offset(i), d, kpack.data() + i * packed);
   }, /*tiles=*/false);
   const int64_t qblocks = (d.queries + kQueriesF32 - 1) / kQueriesF32;
   ParallelFor(pool, pairs * qblocks, [&](int64_t item) {
     thread_local std::unique_ptr<Scratch> scratch = std::make_unique<Scratch>();
-    const int64_t i = item / qblocks, b = i / d.heads, h = i % d.heads;
-    const int64_t offset = (b * d.queries * d.heads + h) * d.dim;
-    const float* vp = v.typed_data() + (b * d.keys * d.heads + h) * d.dim;
+    const int64_t i = item / qblocks, offset = d.query_offset(i);
+    const float* vp = v.typed_data() + d.key_offset(i);
     AttendBlockF32(q.typed_data() + offset, kpack.data() + i * packed, vp, d, (item % qblocks) * kQueriesF32,
                    out->typed_data() + offset, lse->typed_data() + i * d.queries, *scratch);
   }, /*tiles=*/false);
   return ffi::Error::Success();
 }
 
+// Both handlers' signature: the thread pool, q, k, v in T -> out in T, lse float32.
+template <ffi::DataType T>
+auto AttentionBinding() {
+  using Buffer = ffi::Buffer<T>;
+  return ffi::Ffi::Bind()
+      .Ctx<ffi::ThreadPool>()
+      .template Arg<Buffer>()  // `template`: the binding's type depends on T from here on
+      .template Arg<Buffer>()
+      .template Arg<Buffer>()
+      .template Ret<Buffer>()
+      .template Ret<ffi::Buffer<ffi::F32>>();
+}
+
 }  // namespace
 
-XLA_FFI_DEFINE_HANDLER_SYMBOL(AttentionBf16, AttentionBf16Impl,
-                              ffi::Ffi::Bind()
-                                  .Ctx<ffi::ThreadPool>()
-                                  .Arg<ffi::Buffer<ffi::BF16>>()
-                                  .Arg<ffi::Buffer<ffi::BF16>>()
-                                  .Arg<ffi::Buffer<ffi::BF16>>()
-                                  .Ret<ffi::Buffer<ffi::BF16>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
-
-XLA_FFI_DEFINE_HANDLER_SYMBOL(AttentionF32, AttentionF32Impl,
-                              ffi::Ffi::Bind()
-                                  .Ctx<ffi::ThreadPool>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Arg<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>()
-                                  .Ret<ffi::Buffer<ffi::F32>>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(AttentionBf16, AttentionBf16Impl, AttentionBinding<ffi::BF16>());
+XLA_FFI_DEFINE_HANDLER_SYMBOL(AttentionF32, AttentionF32Impl, AttentionBinding<ffi::F32>());
