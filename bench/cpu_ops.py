@@ -63,7 +63,7 @@ def jax_ops(runs: int) -> dict:
              attention=_median_ms(lambda: jax.block_until_ready(attn(q, k, v)), runs))
   if cpu_kernels.available():  # the kernels the CPU dispatch picks on AMX machines (ops/cpu_kernels.py)
     zero = jnp.zeros((HIDDEN,), jnp.bfloat16)
-    fc1_kernel, attn_kernel = jax.jit(cpu_kernels.linear_bf16), jax.jit(attention_lib.attention_cpu)
+    fc1_kernel, attn_kernel = jax.jit(cpu_kernels.linear), jax.jit(attention_lib.attention_cpu)
     out['fc1_kernel'] = _median_ms(lambda: jax.block_until_ready(fc1_kernel(a['x'], a['w'], zero)), runs)
     out['attention_kernel'] = _median_ms(lambda: jax.block_until_ready(attn_kernel(q, k, v)), runs)
   return out

@@ -4,6 +4,11 @@ The kernels need a CPU with AMX-BF16; on one without, the tests that run them ar
 fixture, is missing) and the dispatch test checks that 'auto' does not pick them.
 """
 
+import json
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -91,6 +96,10 @@ def test_dispatch_picks_the_kernel_only_where_it_runs(monkeypatch):
   assert backend.attention_impl('cpu', jnp.bfloat16, 16) == 'chunked'
   assert backend.attention_impl('tpu', jnp.bfloat16, 64) == 'splash'
   assert backend.linear_impl('cpu') == ('cpu' if here else 'xla') and backend.linear_impl('tpu') == 'xla'
+  # the shapes each kernel takes: bf16 K and N multiples of 32, float32 N a multiple of 32, nothing else
+  assert cpu_kernels.supports_linear(jnp.bfloat16, 64, 96) and not cpu_kernels.supports_linear(jnp.bfloat16, 17, 64)
+  assert cpu_kernels.supports_linear(jnp.float32, 17, 64) and not cpu_kernels.supports_linear(jnp.float32, 64, 48)
+  assert not cpu_kernels.supports_linear(jnp.float64, 64, 64) and not cpu_kernels.supports_linear(jnp.float16, 64, 64)
   monkeypatch.setenv('VGGT_OCC_CPU_KERNELS', '0')
   assert backend.attention_impl('cpu', jnp.bfloat16, 64) == 'chunked'
   assert backend.linear_impl('cpu') == 'xla'
@@ -100,12 +109,12 @@ def test_dispatch_picks_the_kernel_only_where_it_runs(monkeypatch):
 
 @AMX
 @pytest.mark.parametrize('m, k, n, bias', [(37, 64, 96, True), (64, 1024, 288, True), (5, 32, 32, False)])
-def test_linear_matches_xla_and_float64(m, k, n, bias):
+def test_linear_bf16_matches_xla_and_float64(m, k, n, bias):
   rng = np.random.default_rng(3)
   x = jnp.asarray(rng.standard_normal((m, k)), jnp.bfloat16)
   w = jnp.asarray(rng.standard_normal((k, n)) / np.sqrt(k), jnp.bfloat16)
   b = jnp.asarray(rng.standard_normal(n) if bias else np.zeros(n), jnp.bfloat16)
-  y = np.asarray(jax.jit(cpu_kernels.linear_bf16)(x, w, b), np.float64)
+  y = np.asarray(jax.jit(cpu_kernels.linear)(x, w, b), np.float64)
   xla = np.asarray(jax.jit(linear._xla_dense)(x, w, b), np.float64)
   ref = np.asarray(x, np.float64) @ np.asarray(w, np.float64) + np.asarray(b, np.float64)
   # one bf16 rounding of a float32 sum: half a bf16 ulp (2^-9 relative) plus float32 accumulation
@@ -113,11 +122,41 @@ def test_linear_matches_xla_and_float64(m, k, n, bias):
   assert np.all(np.abs(y - xla) <= 2**-7 * np.abs(xla) + 1e-4 * np.sqrt(k))  # at most one ulp apart
 
 
+# float32: M below, at and past a 14-row register block / 56-row item, K not a multiple of anything, N one or
+# several 32-column panels
 @AMX
-def test_linear_layer_uses_kernel_with_xla_gradients(monkeypatch):
-  """models/linear.Linear in bf16 runs the kernel on any leading shape; its gradients are the XLA form's."""
-  layer = linear.Linear(64, 96, policy=Policy.named('bfloat16'), rngs=nnx.Rngs(0))
-  x = jax.random.normal(jax.random.key(1), (2, 7, 64), jnp.float32).astype(jnp.bfloat16)
+@pytest.mark.parametrize('m, k, n, bias', [(1, 3, 32, True), (13, 17, 64, False), (57, 40, 96, True),
+                                           (130, 1000, 288, True)])
+def test_linear_f32_matches_float64(m, k, n, bias):
+  rng = np.random.default_rng(4)
+  x = rng.standard_normal((m, k)).astype(np.float32)
+  w = (rng.standard_normal((k, n)) / np.sqrt(k)).astype(np.float32)
+  b = (rng.standard_normal(n) if bias else np.zeros(n)).astype(np.float32)
+  y = jax.jit(cpu_kernels.linear)(x, w, b)
+  assert y.dtype == jnp.float32 and y.shape == (m, n)
+  ref = x.astype(np.float64) @ w + b
+  # a chain of K float32 FMAs from the bias: |error| <= (K + 1) 2^-24 (|x| |w| + |b|) (recursive summation's bound)
+  bound = (k + 1) * 2**-24 * (np.abs(x).astype(np.float64) @ np.abs(w) + np.abs(b))
+  assert np.all(np.abs(np.asarray(y, np.float64) - ref) <= bound)
+  # the error is that of float32 rounding, not of a missing term: typically sqrt(K) ulps, far below the bound
+  assert np.abs(np.asarray(y, np.float64) - ref).max() <= 1e-6 * np.sqrt(k) * np.abs(ref).max()
+
+
+@AMX
+def test_linear_shape_errors_name_the_kernel():
+  x, w, b = jnp.zeros((4, 40)), jnp.zeros((40, 48)), jnp.zeros((48,))
+  with pytest.raises(ValueError, match=r'linear: expected .* float32\[4, 40\], float32\[40, 48\]'):
+    cpu_kernels.linear(x, w, b)  # N 48: not a multiple of 32
+  with pytest.raises(ValueError, match='bfloat16'):
+    cpu_kernels.linear(*(a.astype(jnp.bfloat16) for a in (x[:, :33], w[:33, :32], b[:32])))  # bf16 K 33
+
+
+@AMX
+@pytest.mark.parametrize('policy, target', [('bfloat16', 'vggt_occ_linear_bf16'), ('float32', 'vggt_occ_linear_f32')])
+def test_linear_layer_uses_kernel_with_xla_gradients(monkeypatch, policy, target):
+  """models/linear.Linear runs the kernel on any leading shape; its gradients are the XLA form's."""
+  layer = linear.Linear(64, 96, policy=Policy.named(policy), rngs=nnx.Rngs(0))
+  x = jax.random.normal(jax.random.key(1), (2, 7, 64), jnp.float32).astype(layer.dtype)
   g = jax.random.normal(jax.random.key(2), (2, 7, 96), jnp.float32)
 
   def run():
@@ -127,11 +166,11 @@ def test_linear_layer_uses_kernel_with_xla_gradients(monkeypatch):
     return f.lower(params, x).as_text(), f(params, x)
 
   hlo, (value, grads) = run()
-  assert 'vggt_occ_linear_bf16' in hlo
+  assert target in hlo
   monkeypatch.setenv('VGGT_OCC_CPU_KERNELS', '0')
   hlo_xla, (value_xla, grads_xla) = run()
-  assert 'vggt_occ_linear_bf16' not in hlo_xla
-  np.testing.assert_allclose(value, value_xla, rtol=1e-2)
+  assert target not in hlo_xla
+  np.testing.assert_allclose(value, value_xla, rtol=1e-2 if policy == 'bfloat16' else 1e-5)
   for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(grads_xla)):
     np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))
 
@@ -154,6 +193,52 @@ def test_kernel_results_keep_the_mesh():
 
   jax.jit(f).lower(spec((2, 7, 64)), spec((1, 16, 2, 32)))
   assert seen == [False, False, False]
+
+
+SHARDED_KERNELS = r"""
+import json, re, jax, jax.numpy as jnp, numpy as np
+from flax import nnx
+from vggt_occ_jax.models import linear
+from vggt_occ_jax.models.precision import Policy
+from vggt_occ_jax.models.vggt import attention
+mesh = jax.make_mesh((4, 2), ('data', 'fsdp'), axis_types=(jax.sharding.AxisType.Auto,) * 2)
+put = lambda a, *spec: jax.device_put(a, jax.NamedSharding(mesh, jax.P(*spec)))
+rng = np.random.default_rng(0)
+x, q = rng.standard_normal((16, 10, 64)), rng.standard_normal((8, 40, 4, 32))
+for policy in ('float32', 'bfloat16'):
+  layer = linear.Linear(64, 128, policy=Policy.named(policy), rngs=nnx.Rngs(0))
+  graphdef, params = nnx.split(layer)
+  fsdp = jax.tree.map(lambda a: put(a, *(None,) * (a.ndim - 1), 'fsdp'), params)  # ZeRO-3 style weights
+  f = jax.jit(lambda p, x: nnx.merge(graphdef, p)(x))
+  xs, x1 = put(jnp.asarray(x, layer.dtype), ('data', 'fsdp')), jnp.asarray(x, layer.dtype)
+  hlo = f.lower(fsdp, xs).compile().as_text()
+  a = jax.jit(lambda q: attention.attention(q, q, q))
+  qs, q1 = put(jnp.asarray(q, layer.dtype), ('data', 'fsdp')), jnp.asarray(q, layer.dtype)
+  att_hlo = a.lower(qs).compile().as_text()
+  diff = lambda u, v: float(jnp.abs((u - v).astype(jnp.float32)).max())
+  print(json.dumps(dict(
+      policy=policy, calls=re.findall(r'= \w+\[([\d,]+)\]\S* custom-call\(', hlo),
+      gathered=sorted(re.findall(r'= \w+\[([\d,]+)\]\S* all-gather\(', hlo)), err=diff(f(fsdp, xs), f(params, x1)),
+      att_calls=re.findall(r'custom_call_target="(vggt_occ_\w+)"', att_hlo), att_gathers='all-gather' in att_hlo,
+      att_err=diff(a(qs), a(q1)))))
+"""
+
+
+@AMX
+def test_kernels_run_per_device_under_a_mesh():
+  """On 8 devices (the batch over all of them, the weights FSDP-split) each device runs the kernels on its own
+  shards: the Linear's custom call sees 160 / 8 = 20 rows and only the weights are gathered; attention gathers
+  nothing. Without the per-device shard_map XLA gathers x and runs the whole call on every device. Results equal
+  one device's."""
+  env = dict(os.environ, JAX_PLATFORMS='cpu', XLA_FLAGS='--xla_force_host_platform_device_count=8')
+  out = subprocess.run([sys.executable, '-c', SHARDED_KERNELS], env=env, capture_output=True, text=True)
+  assert out.returncode == 0, out.stderr[-3000:]
+  results = [json.loads(line) for line in out.stdout.splitlines() if line.startswith('{')]
+  assert [r['policy'] for r in results] == ['float32', 'bfloat16'], out.stdout
+  for r in results:
+    assert r['calls'] == ['20,128'] and r['gathered'] == ['128', '64,128'], r
+    assert r['att_calls'] and not r['att_gathers'], r
+    assert r['err'] == 0 and r['att_err'] == 0, r  # the same rows through the same kernel
 
 
 def test_kernel_sources_ship_with_the_package():

@@ -12,7 +12,7 @@ from jax.sharding import PartitionSpec as P
 
 from vggt_occ_jax.models.occ import blocks, pada
 from vggt_occ_jax.models.vggt import attention as attn
-from vggt_occ_jax.ops import sampling
+from vggt_occ_jax.ops import per_device, sampling
 from vggt_occ_jax.train import aot
 
 
@@ -48,11 +48,13 @@ def test_attention_auto_under_a_mesh(devices, batch, spec):
     assert 'tpu_custom_call' in hlo and 'all-gather' not in hlo
 
 
-def test_shard_spec():
+def test_split_spec():
   mesh = jax.sharding.AbstractMesh((2, 2), ('data', 'fsdp'))
-  assert attn._shard_spec(mesh, (8, 16, 256, 64)) == P(('data', 'fsdp'))
-  assert attn._shard_spec(mesh, (1, 16, 256, 64)) == P(None, ('data', 'fsdp'))
-  assert attn._shard_spec(mesh, (2, 6, 256, 64)) == P()
+  assert per_device.split_spec(mesh, (8, 16, 256, 64), (0, 1)) == P(('data', 'fsdp'))
+  assert per_device.split_spec(mesh, (1, 16, 256, 64), (0, 1)) == P(None, ('data', 'fsdp'))
+  assert per_device.split_spec(mesh, (2, 6, 256, 64), (0, 1)) == P()
+  assert per_device.split_spec(mesh, (2, 6, 8, 64), (0, 2)) == P(None, None, ('data', 'fsdp'))
+  assert per_device.split_spec(None, (8, 16), (0,)) == P()
 
 
 def _one_chip(devices, *shapes):

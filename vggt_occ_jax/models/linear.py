@@ -4,8 +4,8 @@ Operands (inputs, kernel, bias) in the policy's compute dtype, accumulation and 
 the result rounded to the compute dtype: with bf16 compute this is torch autocast's linear / conv. On XLA:CPU
 it is also the fast form: a bf16 x bf16 -> f32 dot runs on AMX through YNNPACK (~1.5 TFLOP/s on 2 Xeon cores
 against ~0.25 for float32), while a bf16 -> bf16 dot is upcast to a float32 dot. With a float32 (or float64)
-policy these are ``nnx.Linear`` / ``nnx.Conv``. On CPUs with AMX-BF16 a bf16 Linear runs the AMX kernel of
-``ops/cpu_kernels.py`` instead of XLA's dot (the same numerics; its speed in ``ops/backend.py``). Same params
+policy these are ``nnx.Linear`` / ``nnx.Conv``. On CPUs with AMX-BF16 a bf16 or float32 Linear runs the kernels
+of ``ops/cpu_kernels.py`` instead of XLA's dot (the same numerics; their speed in ``ops/backend.py``). Same params
 (Linear kernel [in, out], Conv kernel [*window, in, out], bias [out]) in the policy's weight dtype.
 """
 
@@ -24,17 +24,18 @@ def _policy_kwargs(policy: Policy) -> dict:
 
 
 def _xla_dense(x: jax.Array, w: jax.Array, b: jax.Array) -> jax.Array:
-  """bf16(x [M, K] w [K, N] + b [N]), float32 accumulation and bias add: what ``Linear`` computes in bf16."""
+  """x [M, K] w [K, N] + b [N] in x's dtype, float32 accumulation and bias add: what ``Linear`` computes in bf16
+  or float32."""
   return (jnp.dot(x, w, preferred_element_type=jnp.float32) + b.astype(jnp.float32)).astype(x.dtype)
 
 
 @jax.custom_vjp
 def _cpu_dense(x: jax.Array, w: jax.Array, b: jax.Array) -> jax.Array:
-  return cpu_kernels.linear_bf16(x, w, b)
+  return cpu_kernels.linear(x, w, b)
 
 
 def _cpu_dense_fwd(x, w, b):
-  return cpu_kernels.linear_bf16(x, w, b), (x, w, b)
+  return cpu_kernels.linear(x, w, b), (x, w, b)
 
 
 def _cpu_dense_bwd(res, dy):

@@ -122,7 +122,7 @@ def run(impl: str, choose: Callable[[str], str], impls: Mapping[str, Callable], 
 
 
 def linear_impl(platform: str) -> str:
-  """models/linear.py's bf16 Linear (K, N multiples of 32): 'cpu' (ops/cpu_kernels.py) | 'xla' (XLA's dot)."""
+  """models/linear.py's Linear where ops/cpu_kernels.supports_linear: 'cpu' (ops/cpu_kernels.py) | 'xla' (XLA's dot)."""
   return 'cpu' if platform == 'cpu' and cpu_kernels.available() else 'xla'
 
 

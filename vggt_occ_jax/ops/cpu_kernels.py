@@ -1,17 +1,19 @@
 """CPU kernels as XLA FFI custom calls, built from ``ops/csrc`` with the machine's C++ compiler on first use.
 
 XLA:CPU has no fused attention (its best form, models/vggt/attention.py 'chunked', runs at about half the speed
-of torch's CPU flash-attention kernel on the same cores) and its bf16 dot is slower than oneDNN's. Here:
+of torch's CPU flash-attention kernel on the same cores) and its dots are slower than oneDNN's / MKL's. Here:
 - ``attention``: exact attention, bf16 on AMX tiles (``csrc/attention_cpu.cc``; the numerics of torch's CPU
   flash attention under autocast) and float32 on AVX-512;
-- ``linear_bf16``: autocast's bf16 Linear on AMX tiles (``csrc/linear_cpu.cc``).
+- ``linear``: a Linear layer, bf16 on AMX tiles (autocast's bf16 Linear) and float32 on AVX-512
+  (``csrc/linear_cpu.cc``).
 All of them need a CPU with AMX-BF16 (Intel Sapphire Rapids and later): one library, one check.
 
 The shared library is compiled once per source / flag / jax version into ``$VGGT_OCC_KERNEL_CACHE`` (default
 ``~/.cache/vggt_occ_jax``; g++ or ``$CXX``, a few seconds) and registered with ``jax.ffi``. ``available()`` says
 whether this machine runs them: the CPU must report ``CPU_FEATURES``, a compiler must build them, and
 ``VGGT_OCC_CPU_KERNELS=0`` turns them off; the reason they do not run is logged once (INFO). ``ops/backend.py``
-picks them only when available.
+picks them only when available. Under a mesh of several devices each device runs them on its shards
+(``ops/per_device.py``: the rows of a Linear, the batch or else the heads of attention).
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ import jax.numpy as jnp
 from jax.sharding import NamedSharding
 from jax.sharding import PartitionSpec as P
 
+from vggt_occ_jax.ops import per_device
+
 log = logging.getLogger(__name__)
 
 CSRC = Path(__file__).parent / 'csrc'
@@ -40,7 +44,7 @@ FLAGS = ('-O3', '-std=c++17', '-shared', '-fPIC', '-mavx512f', '-mavx512bw', '-m
          '-mavx512bf16', '-mamx-tile', '-mamx-bf16')
 CPU_FEATURES = ('amx_bf16', 'amx_tile', 'avx512_bf16')
 ATTENTION_TARGETS = {'bfloat16': 'vggt_occ_attention_bf16', 'float32': 'vggt_occ_attention_f32'}
-LINEAR_TARGET = 'vggt_occ_linear_bf16'
+LINEAR_TARGETS = {'bfloat16': 'vggt_occ_linear_bf16', 'float32': 'vggt_occ_linear_f32'}
 
 
 class KernelUnavailable(RuntimeError):
@@ -104,7 +108,7 @@ def _registered() -> str | None:
       reason = str(e)
     else:
       symbols = {ATTENTION_TARGETS['bfloat16']: lib.AttentionBf16, ATTENTION_TARGETS['float32']: lib.AttentionF32,
-                 LINEAR_TARGET: lib.LinearBf16}
+                 LINEAR_TARGETS['bfloat16']: lib.LinearBf16, LINEAR_TARGETS['float32']: lib.LinearF32}
       for target, symbol in symbols.items():
         jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(symbol), platform='cpu')
       return None
@@ -149,14 +153,21 @@ def attention(q: jax.Array, k: jax.Array, v: jax.Array) -> tuple[jax.Array, jax.
   """q [B, N, H, D], k / v [B, M, H, D], bf16 or float32, D % 32 == 0, D <= 256 -> (out [B, N, H, D] in q's dtype,
   lse [B, H, N] float32): softmax(q k^T / sqrt(D)) v and the logsumexp of the scaled logits."""
   require()
-  b, n, h, d = q.shape
+  d = q.shape[-1]
   if not supports_attention(q.dtype, d) or {x.dtype for x in (q, k, v)} != {q.dtype}:
     raise ValueError(f'attention: expected bf16 or float32 q, k, v with a head dim that is a multiple of 32 up to '
                      f'256, got {q.dtype} / {k.dtype} / {v.dtype}, head dim {d}')
-  spec = _spec(q)
-  out_types = (_result(q, q.shape, q.dtype, spec), _result(q, (b, h, n), jnp.float32, P(spec[0], spec[2], spec[1])))
   target = ATTENTION_TARGETS[jnp.dtype(q.dtype).name]
-  return jax.ffi.ffi_call(target, out_types, vmap_method='sequential')(q, k, v)
+
+  def kernel(q, k, v):  # on one device's shards
+    (b, n, h, _), spec = q.shape, _spec(q)
+    lse_type = _result(q, (b, h, n), jnp.float32, P(spec[0], spec[2], spec[1]))
+    return jax.ffi.ffi_call(target, (_result(q, q.shape, q.dtype, spec), lse_type), vmap_method='sequential')(q, k, v)
+
+  mesh = per_device.mesh_of(q)
+  spec = per_device.split_spec(mesh, q.shape, (0, 2))  # the batch, else the heads
+  padded = tuple(spec) + (None,) * (4 - len(spec))
+  return per_device.call(kernel, mesh, (spec,) * 3, (spec, P(padded[0], padded[2])), q, k, v)
 
 
 def supports_attention(dtype, head_dim: int) -> bool:
@@ -164,16 +175,26 @@ def supports_attention(dtype, head_dim: int) -> bool:
   return jnp.dtype(dtype).name in ATTENTION_TARGETS and head_dim % 32 == 0 and head_dim <= 256
 
 
-def linear_bf16(x: jax.Array, w: jax.Array, bias: jax.Array) -> jax.Array:
-  """x [M, K], w [K, N], bias [N] bf16, K and N multiples of 32 -> bf16(x w + bias) [M, N] (float32 accumulation)."""
+def linear(x: jax.Array, w: jax.Array, bias: jax.Array) -> jax.Array:
+  """x [M, K], w [K, N], bias [N] (bf16: K and N multiples of 32; float32: N a multiple of 32) -> x w + bias
+  [M, N] in their dtype: for bf16 accumulated and biased in float32, rounded once."""
   require()
   if not supports_linear(x.dtype, *w.shape) or {a.dtype for a in (x, w, bias)} != {x.dtype} or x.ndim != 2:
-    raise ValueError(f'linear_bf16: expected bf16 x [M, K], w [K, N], bias [N] with K, N multiples of 32, got '
-                     f'{x.dtype}{list(x.shape)}, {w.dtype}{list(w.shape)}, {bias.dtype}{list(bias.shape)}')
-  out_type = _result(x, (x.shape[0], w.shape[1]), x.dtype, P(_spec(x)[0], None))
-  return jax.ffi.ffi_call(LINEAR_TARGET, out_type, vmap_method='sequential')(x, w, bias)
+    raise ValueError(f'linear: expected bf16 (K, N multiples of 32) or float32 (N a multiple of 32) x [M, K], '
+                     f'w [K, N], bias [N], got {x.dtype}{list(x.shape)}, {w.dtype}{list(w.shape)}, '
+                     f'{bias.dtype}{list(bias.shape)}')
+  target = LINEAR_TARGETS[jnp.dtype(x.dtype).name]
+
+  def kernel(x, w, bias):  # on one device's rows
+    out_type = _result(x, (x.shape[0], w.shape[1]), x.dtype, P(_spec(x)[0], None))
+    return jax.ffi.ffi_call(target, out_type, vmap_method='sequential')(x, w, bias)
+
+  mesh = per_device.mesh_of(x)
+  rows = per_device.split_spec(mesh, x.shape, (0,))
+  return per_device.call(kernel, mesh, (rows, P(), P()), rows, x, w, bias)
 
 
 def supports_linear(dtype, k: int, n: int) -> bool:
-  """Whether ``linear_bf16`` takes a [K, N] weight of ``dtype`` (it does not check the machine)."""
-  return jnp.dtype(dtype) == jnp.bfloat16 and k % 32 == 0 and n % 32 == 0
+  """Whether ``linear`` takes a [K, N] weight of ``dtype`` (it does not check the machine)."""
+  name = jnp.dtype(dtype).name
+  return (name == 'bfloat16' and k % 32 == 0 and n % 32 == 0) or (name == 'float32' and n % 32 == 0)

@@ -18,9 +18,9 @@ Implementations (``impl``):
 - ``"splash"``: the Pallas TPU splash-attention kernel (``jax.experimental.pallas.ops.tpu.splash_attention``),
   fused forward and backward. Its blocks are 128 tokens: the sequence is zero-padded to a multiple of 128 and
   the padding is a second segment (``segment_ids``), so real queries never attend to it and padded queries
-  (dropped) attend only to padding (no empty softmax row). Under a mesh (the aval's, or a context mesh) the
-  kernel runs in a ``shard_map`` (Mosaic kernels are not partitioned automatically): the batch dim over every
-  mesh axis when it divides, else the heads, else replicated. TPU only (``interpret=True`` runs the kernel in
+  (dropped) attend only to padding (no empty softmax row). Under a mesh the kernel runs per device
+  (``ops/per_device.py``; Mosaic kernels are not partitioned automatically): the batch dim over every mesh axis
+  when it divides, else the heads, else replicated. TPU only (``interpret=True`` runs the kernel in
   the Pallas interpreter, e.g. on CPU, for tests).
 - ``"cudnn"``: ``jax.nn.dot_product_attention(implementation="cudnn")`` (GPU, fp16/bf16).
 - ``"cpu"``: the CPU kernel (``ops/cpu_kernels.py``; bf16 on AMX, float32 on AVX-512; head dim a multiple of 32),
@@ -44,9 +44,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_kernel as splash_kernel
 from jax.experimental.pallas.ops.tpu.splash_attention import splash_attention_mask as splash_mask
-from jax.sharding import PartitionSpec as P
 
-from vggt_occ_jax.ops import backend, cpu_kernels
+from vggt_occ_jax.ops import backend, cpu_kernels, per_device
 
 # Bytes of fp32 logits per step. Forward: one head per step, ~12 MB (bf16 global attention at 3486 tokens: 72 ms
 # against 128 ms for all 6 heads in 8 MB steps; frame attention alike). Backward: all heads, 8 MB.
@@ -233,16 +232,6 @@ def _splash(heads: int, length: int, interpret: bool):
   return splash_kernel.make_splash_mha_single_device(mask, interpret=interpret)
 
 
-def _shard_spec(mesh, shape: tuple[int, ...]) -> P:
-  """Batch dim of a [B, heads, N, hd] array over every mesh axis if it divides, else the heads, else none."""
-  axes = tuple(mesh.axis_names)
-  if shape[0] % mesh.size == 0:
-    return P(axes)
-  if shape[1] % mesh.size == 0:
-    return P(None, axes)
-  return P()
-
-
 def attention_splash(q: jax.Array, k: jax.Array, v: jax.Array, *, interpret: bool = False) -> jax.Array:
   """Pallas splash attention on [B, N, heads, hd] (see the module docstring: padding, segments, sharding)."""
   b, n, h, d = q.shape
@@ -256,14 +245,9 @@ def attention_splash(q: jax.Array, k: jax.Array, v: jax.Array, *, interpret: boo
     ids = splash_kernel.SegmentIds(segments, segments)
     return jax.vmap(lambda a, bb, c: kernel(a, bb, c, segment_ids=ids))(qi, ki, vi)
 
-  mesh = jax.typeof(q).sharding.mesh
-  if mesh.empty:
-    mesh = jax.sharding.get_abstract_mesh()
-  if mesh.empty or mesh.size == 1:
-    out = per_sample(qt, kt, vt)
-  else:
-    spec = _shard_spec(mesh, qt.shape)
-    out = jax.shard_map(per_sample, mesh=mesh, in_specs=(spec,) * 3, out_specs=spec, check_vma=False)(qt, kt, vt)
+  mesh = per_device.mesh_of(q)
+  spec = per_device.split_spec(mesh, qt.shape, (0, 1))  # the batch, else the heads
+  out = per_device.call(per_sample, mesh, (spec,) * 3, spec, qt, kt, vt)
   return out.transpose(0, 2, 1, 3)[:, :n]
 
 

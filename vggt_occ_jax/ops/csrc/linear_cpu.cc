@@ -1,15 +1,26 @@
-// A bf16 linear layer for x86 CPUs with AMX-BF16, an XLA FFI custom call: torch autocast's nn.Linear.
+// Linear layers for x86 CPUs, XLA FFI custom calls: bf16 on AMX-BF16 (torch autocast's nn.Linear) and float32
+// on AVX-512.
 //
-// x [M, K], w [K, N], bias [N] bf16, K and N multiples of 32 -> y [M, N] bf16 = bf16(x w + bias), the product
-// accumulated in float32, the bias added in float32, one rounding at the end.
+// bf16: x [M, K], w [K, N], bias [N] bf16, K and N multiples of 32 -> y [M, N] bf16 = bf16(x w + bias), the
+// product accumulated in float32, the bias added in float32, one rounding at the end. w is repacked into AMX's
+// pair-interleaved B-operand tiles ([N / 16][K / 32] tiles of 16 k-pairs x 16 columns), then each item, 32 rows x
+// up to 256 columns of y, runs 2 x 2 C tiles per 32 columns over K in steps of 32 (two A tiles straight from x's
+// rows, two B tiles).
 //
-// Work: w is repacked into AMX's pair-interleaved B-operand tiles ([N / 16][K / 32] tiles of 16 k-pairs x 16
-// columns), then each item, 32 rows x up to 256 columns of y, runs 2 x 2 C tiles per 32 columns over K in
-// steps of 32 (two A tiles straight from x's rows, two B tiles). Items run on XLA's intra-op thread pool.
+// float32: the same shapes, N a multiple of 32 (K any) -> y = x w + bias, each entry one FMA chain over K
+// started from the bias. A GotoBLAS-style GEMM: w is repacked into [N / 32] panels of K x 32 (one cache-line
+// pair per k), each item takes 56 rows of x, transposes them into 4 panels of K x 14, and runs every w panel
+// over them with 14 x 32 register blocks (28 accumulators; 14 broadcasts and 2 loads per 28 FMAs). The item's
+// x panels (56 x K) stay in L2 across the w panels, each w panel in L1 / L2 across the 4 x panels; K is not
+// split, so y is written once. On 2 Sapphire Rapids cores: 290-315 GFLOP/s at VGGT-1B's shapes against XLA's
+// dot's 245-275 (bench/linear.py).
+//
+// Items run on XLA's intra-op thread pool.
 
 #include <algorithm>
 #include <cstdint>
 #include <cstring>
+#include <new>
 #include <vector>
 
 #include "amx.h"
@@ -23,8 +34,11 @@ using vggt_occ::kTile;
 using vggt_occ::ParallelFor;
 using vggt_occ::RequestAmx;
 
-constexpr int kRows = 32;     // rows of y per item: two tile rows
-constexpr int kCols = 256;    // columns of y per item (at most)
+constexpr int kRows = 32;     // bf16: rows of y per item, two tile rows
+constexpr int kCols = 256;    // bf16: columns of y per item (at most)
+constexpr int kF32Rows = 14;  // float32: rows of a register block
+constexpr int kF32Cols = 32;  // float32: columns of a register block, two vectors
+constexpr int kF32Panels = 4;  // float32: register-block rows per item (56 rows of y)
 
 // Columns [16 nb, 16 nb + 16) of w [K, N] -> K / 32 B tiles: row r of tile c holds rows 32 c + 2r and
 // 32 c + 2r + 1 of those columns, interleaved.
@@ -113,6 +127,102 @@ ffi::Error LinearBf16Impl(ffi::ThreadPool pool, ffi::Buffer<ffi::BF16> x, ffi::B
   return ffi::Error::Success();
 }
 
+// A float32 buffer on 64-byte boundaries, left uninitialised.
+struct AlignedFloats {
+  explicit AlignedFloats(int64_t size) : data(new (std::align_val_t(64)) float[size]) {}
+  ~AlignedFloats() { ::operator delete[](data, std::align_val_t(64)); }
+  float* const data;
+};
+
+// Columns [32 jp, 32 jp + 32) of w [K, N] -> one panel [K][32].
+void PackF32Columns(const float* w, int64_t k, int64_t n, int64_t jp, float* out) {
+  for (int64_t r = 0; r < k; ++r) {
+    const float* src = w + r * n + jp * kF32Cols;
+    _mm512_store_ps(out + r * kF32Cols, _mm512_loadu_ps(src));
+    _mm512_store_ps(out + r * kF32Cols + 16, _mm512_loadu_ps(src + 16));
+  }
+}
+
+// Rows [r0, r0 + 14) of x [M, K] -> one panel [K][14], rows past M as zeros.
+void PackF32Rows(const float* x, int64_t m, int64_t k, int64_t r0, float* out) {
+  for (int i = 0; i < kF32Rows; ++i) {
+    const float* src = x + (r0 + i) * k;
+    const bool valid = r0 + i < m;
+    for (int64_t r = 0; r < k; ++r) out[r * kF32Rows + i] = valid ? src[r] : 0.0f;
+  }
+}
+
+// c[14, 32] (row stride ldc) = bias[32] + a b over K, a one x panel [K][14], b one w panel [K][32].
+void F32Block(int64_t k, const float* __restrict a, const float* __restrict b, const float* bias, float* c,
+              int64_t ldc) {
+  __m512 lo[kF32Rows], hi[kF32Rows];
+  const __m512 bias_lo = _mm512_loadu_ps(bias), bias_hi = _mm512_loadu_ps(bias + 16);
+#pragma GCC unroll 14
+  for (int i = 0; i < kF32Rows; ++i) {
+    lo[i] = bias_lo;
+    hi[i] = bias_hi;
+  }
+  for (int64_t r = 0; r < k; ++r) {
+    const __m512 b_lo = _mm512_load_ps(b + r * kF32Cols), b_hi = _mm512_load_ps(b + r * kF32Cols + 16);
+    // the panel row 8 steps ahead into L1 (+7 % at VGGT-1B's fc1; past the end it is a harmless hint)
+    _mm_prefetch(reinterpret_cast<const char*>(b + (r + 8) * kF32Cols), _MM_HINT_T0);
+    _mm_prefetch(reinterpret_cast<const char*>(b + (r + 8) * kF32Cols + 16), _MM_HINT_T0);
+#pragma GCC unroll 14
+    for (int i = 0; i < kF32Rows; ++i) {
+      const __m512 ai = _mm512_set1_ps(a[r * kF32Rows + i]);
+      lo[i] = _mm512_fmadd_ps(ai, b_lo, lo[i]);
+      hi[i] = _mm512_fmadd_ps(ai, b_hi, hi[i]);
+    }
+  }
+#pragma GCC unroll 14
+  for (int i = 0; i < kF32Rows; ++i) {
+    _mm512_storeu_ps(c + i * ldc, lo[i]);
+    _mm512_storeu_ps(c + i * ldc + 16, hi[i]);
+  }
+}
+
+ffi::Error LinearF32Impl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
+                         ffi::Buffer<ffi::F32> bias, ffi::ResultBuffer<ffi::F32> y) {
+  const auto xd = x.dimensions(), wd = w.dimensions(), bd = bias.dimensions();
+  if (xd.size() != 2 || wd.size() != 2 || bd.size() != 1 || xd[1] != wd[0] || bd[0] != wd[1]) {
+    return ffi::Error::InvalidArgument("linear_cpu float32: expected x [M, K], w [K, N], bias [N]");
+  }
+  const int64_t m = xd[0], k = xd[1], n = wd[1];
+  if (n % kF32Cols != 0) return ffi::Error::InvalidArgument("linear_cpu float32: N must be a multiple of 32");
+  const float* xp = x.typed_data();
+  const float* bp = bias.typed_data();
+  float* yp = y->typed_data();
+
+  AlignedFloats wpack(k * n);
+  ParallelFor(pool, n / kF32Cols,
+              [&](int64_t jp) { PackF32Columns(w.typed_data(), k, n, jp, wpack.data + jp * k * kF32Cols); },
+              /*tiles=*/false);
+  constexpr int64_t item_rows = kF32Panels * kF32Rows;
+  ParallelFor(pool, (m + item_rows - 1) / item_rows, [&](int64_t item) {
+    const int64_t m0 = item * item_rows;
+    const int panels = static_cast<int>(std::min<int64_t>(kF32Panels, (m - m0 + kF32Rows - 1) / kF32Rows));
+    thread_local std::vector<float> xpack;
+    xpack.resize(kF32Panels * kF32Rows * k);
+    for (int p = 0; p < panels; ++p) PackF32Rows(xp, m, k, m0 + p * kF32Rows, xpack.data() + p * kF32Rows * k);
+    alignas(64) float tail[kF32Rows * kF32Cols];  // the last rows' block, when fewer than 14 remain
+    for (int64_t jp = 0; jp < n / kF32Cols; ++jp) {
+      const float* panel = wpack.data + jp * k * kF32Cols;
+      for (int p = 0; p < panels; ++p) {
+        const int64_t r0 = m0 + p * kF32Rows, rows = std::min<int64_t>(kF32Rows, m - r0);
+        float* out = yp + r0 * n + jp * kF32Cols;
+        const float* a = xpack.data() + p * kF32Rows * k;
+        if (rows == kF32Rows) {
+          F32Block(k, a, panel, bp + jp * kF32Cols, out, n);
+          continue;
+        }
+        F32Block(k, a, panel, bp + jp * kF32Cols, tail, kF32Cols);
+        for (int64_t i = 0; i < rows; ++i) std::memcpy(out + i * n, tail + i * kF32Cols, sizeof(float) * kF32Cols);
+      }
+    }
+  });
+  return ffi::Error::Success();
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(LinearBf16, LinearBf16Impl,
@@ -122,3 +232,11 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(LinearBf16, LinearBf16Impl,
                                   .Arg<ffi::Buffer<ffi::BF16>>()
                                   .Arg<ffi::Buffer<ffi::BF16>>()
                                   .Ret<ffi::Buffer<ffi::BF16>>());
+
+XLA_FFI_DEFINE_HANDLER_SYMBOL(LinearF32, LinearF32Impl,
+                              ffi::Ffi::Bind()
+                                  .Ctx<ffi::ThreadPool>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Arg<ffi::Buffer<ffi::F32>>()
+                                  .Ret<ffi::Buffer<ffi::F32>>());
