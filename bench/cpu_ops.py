@@ -6,7 +6,7 @@ thunks run on that core too), bf16 as the two precision paths run them:
 - ``fc1``: [3486, 384] x [384, 1536], bf16 operands, float32 accumulation, bf16 result (JAX: dot_general with
   preferred_element_type float32, then a cast; torch: F.linear on bf16 tensors, oneDNN);
 - ``gelu``: exact (erf) GELU of the bf16 fc1 output, computed in float32, rounded to bf16 (JAX: the policy's
-  to_float / layers.gelu / cast; torch: F.gelu on bf16, which computes in float32 inside);
+  models/linear.gelu on the float32 upcast, then a cast; torch: F.gelu on bf16, which computes in float32 inside);
 - ``attention``: the bench config's global attention, q, k, v bf16 [1, 3486, 6, 64] (JAX: models/vggt/
   attention.py 'chunked'; torch: F.scaled_dot_product_attention).
 Where the CPU kernels run (ops/cpu_kernels.py, AMX), also ``fc1_kernel`` and ``attention_kernel``: the same ops
@@ -48,14 +48,14 @@ def jax_ops(runs: int) -> dict:
   import jax
   import jax.numpy as jnp
 
+  from vggt_occ_jax.models import linear
   from vggt_occ_jax.models.vggt import attention as attention_lib
-  from vggt_occ_jax.models.vggt import layers
   from vggt_occ_jax.ops import cpu_kernels
 
   a = {k: jnp.asarray(v, jnp.bfloat16) for k, v in _inputs().items()}
   fc1 = jax.jit(lambda x, w: jax.lax.dot_general(x, w, (((1,), (0,)), ((), ())),
                                                   preferred_element_type=jnp.float32).astype(jnp.bfloat16))
-  gelu = jax.jit(lambda h: layers.gelu(h.astype(jnp.float32)).astype(jnp.bfloat16))
+  gelu = jax.jit(lambda h: linear.gelu(h.astype(jnp.float32)).astype(jnp.bfloat16))
   attn = jax.jit(lambda q, k, v: attention_lib.attention(q, k, v, impl='chunked'))
   q, k, v = a['qkv']
   out = dict(fc1=_median_ms(lambda: jax.block_until_ready(fc1(a['x'], a['w'])), runs),

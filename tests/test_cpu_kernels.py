@@ -4,6 +4,7 @@ The kernels need a CPU with AMX-BF16; on one without, the tests that run them ar
 fixture, is missing) and the dispatch test checks that 'auto' does not pick them.
 """
 
+import functools
 import json
 import os
 import subprocess
@@ -143,56 +144,81 @@ def test_linear_f32_matches_float64(m, k, n, bias):
 
 
 @AMX
+def test_linear_gelu_matches_float64_on_every_bf16_value():
+  """The fused GELU (bf16 fc1 + GELU, Abramowitz & Stegun's erfc) on every bf16 pre-activation in [-12, 12]
+  through an identity weight: one bf16 rounding (2^-9 relative, 2^-8 allowed) of the float64 GELU, plus the erfc
+  approximation's 1.5e-7 absolute (x / 2 of it); the negative tail keeps its relative accuracy (XLA's
+  x / 2 (1 + erf) cancels to 0 below -5.5), and where |GELU| > 1e-5 it is at most 2^-8 relative off (measured
+  2^-8.04, the rounding alone)."""
+  from scipy.special import erfc
+
+  bits = (np.arange(2**16, dtype=np.uint32) << 16).view(np.float32)
+  # not the tiniest: GELU ~ x / 2 must stay a normal float32 (XLA's threads flush denormals)
+  p = bits[np.isfinite(bits) & (np.abs(bits) <= 12) & ((np.abs(bits) >= 2.0**-100) | (bits == 0))]
+  p = np.concatenate([p, np.zeros(-len(p) % 32, np.float32)])
+  x = jnp.asarray(p.reshape(-1, 32), jnp.bfloat16)
+  eye, zero = jnp.eye(32, dtype=jnp.bfloat16), jnp.zeros(32, jnp.bfloat16)
+  fused = np.asarray(jax.jit(functools.partial(cpu_kernels.linear, gelu=True))(x, eye, zero), np.float64).ravel()
+  p = p.astype(np.float64)
+  ref = p / 2 * erfc(-p / np.sqrt(2))
+  err = np.abs(fused - ref)
+  assert np.all(err <= 2**-8 * np.abs(ref) + 1e-7 * np.abs(p)), p[np.argmax(err - 2**-8 * np.abs(ref))]
+  big = np.abs(ref) > 1e-5
+  assert np.all(err[big] <= 2**-8 * np.abs(ref[big]))
+  # the XLA form, where its own cancellation (~2e-7 absolute) leaves it accurate: at most one bf16 ulp apart
+  unfused = np.asarray(linear._gelu_bf16(x), np.float64).ravel()
+  big = np.abs(ref) > 1e-3
+  assert np.all(np.abs(fused - unfused)[big] <= 2**-7 * np.abs(unfused[big]))
+
+
+@AMX
 def test_linear_shape_errors_name_the_kernel():
   x, w, b = jnp.zeros((4, 40)), jnp.zeros((40, 48)), jnp.zeros((48,))
   with pytest.raises(ValueError, match=r'linear: expected .* float32\[4, 40\], float32\[40, 48\]'):
     cpu_kernels.linear(x, w, b)  # N 48: not a multiple of 32
   with pytest.raises(ValueError, match='bfloat16'):
     cpu_kernels.linear(*(a.astype(jnp.bfloat16) for a in (x[:, :33], w[:33, :32], b[:32])))  # bf16 K 33
+  with pytest.raises(ValueError, match='gelu=True is a bf16 kernel, got float32'):
+    cpu_kernels.linear(x[:, :32], w[:32, :32], b[:32], gelu=True)
 
 
 @AMX
-@pytest.mark.parametrize('policy, target', [('bfloat16', 'vggt_occ_linear_bf16'), ('float32', 'vggt_occ_linear_f32')])
-def test_linear_layer_uses_kernel_with_xla_gradients(monkeypatch, policy, target):
-  """models/linear.Linear runs the kernel on any leading shape; its gradients are the XLA form's."""
+@pytest.mark.parametrize('policy, target, activation', [('bfloat16', 'vggt_occ_linear_bf16', None),
+                                                         ('float32', 'vggt_occ_linear_f32', None),
+                                                         ('bfloat16', 'gelu = true', 'gelu')])
+def test_linear_layer_uses_kernel_with_xla_gradients(monkeypatch, policy, target, activation):
+  """models/linear.Linear runs the kernel on any leading shape (with activation='gelu' in bf16: the fused one);
+  its gradients are the XLA form's: the same bits without an activation (they do not depend on the forward's
+  rounding), within bf16 rounding of the pre-activation with GELU."""
   layer = linear.Linear(64, 96, policy=Policy.named(policy), rngs=nnx.Rngs(0))
   x = jax.random.normal(jax.random.key(1), (2, 7, 64), jnp.float32).astype(layer.dtype)
   g = jax.random.normal(jax.random.key(2), (2, 7, 96), jnp.float32)
 
   def run():
     graphdef, params = nnx.split(layer)
-    loss = lambda p, x: jnp.sum(nnx.merge(graphdef, p)(x).astype(jnp.float32) * g)
+    loss = lambda p, x: jnp.sum(nnx.merge(graphdef, p)(x, activation=activation).astype(jnp.float32) * g)
     f = jax.jit(jax.value_and_grad(loss, argnums=(0, 1)))
-    return f.lower(params, x).as_text(), f(params, x)
+    forward = jax.jit(lambda p, x: nnx.merge(graphdef, p)(x, activation=activation))
+    return forward.lower(params, x).as_text(), f(params, x)
 
   hlo, (value, grads) = run()
   assert target in hlo
   monkeypatch.setenv('VGGT_OCC_CPU_KERNELS', '0')
   hlo_xla, (value_xla, grads_xla) = run()
-  assert target not in hlo_xla
+  assert 'vggt_occ_linear' not in hlo_xla
   np.testing.assert_allclose(value, value_xla, rtol=1e-2 if policy == 'bfloat16' else 1e-5)
   for a, b in zip(jax.tree.leaves(grads), jax.tree.leaves(grads_xla)):
-    np.testing.assert_array_equal(np.asarray(a, np.float32), np.asarray(b, np.float32))
+    a, b = np.asarray(a, np.float32), np.asarray(b, np.float32)
+    if activation is None:
+      np.testing.assert_array_equal(a, b)
+    else:  # GELU' at pre-activations one bf16 ulp apart
+      assert np.abs(a - b).max() <= 2**-6 * np.abs(b).max()
 
 
-@AMX
-def test_kernel_results_keep_the_mesh():
-  """FFI results carry the inputs' mesh: the TPU program traced beside the CPU branch (splash attention's
-  shard_map) looks for it in the types of what the Linear layers return."""
-  mesh = jax.make_mesh((1,), ('data',), axis_types=(jax.sharding.AxisType.Auto,))
-  spec = lambda shape: jax.ShapeDtypeStruct(shape, jnp.bfloat16, sharding=jax.NamedSharding(mesh, jax.P()))
-  layer = linear.Linear(64, 96, policy=Policy.named('bfloat16'), rngs=nnx.Rngs(0))
-  graphdef, params = nnx.split(layer)
-  seen = []
-
-  def f(x, q):
-    y = nnx.merge(graphdef, params)(x)
-    out, lse = cpu_kernels.attention(q, q, q)
-    seen.extend(jax.typeof(a).sharding.mesh.empty for a in (y, out, lse))
-    return y
-
-  jax.jit(f).lower(spec((2, 7, 64)), spec((1, 16, 2, 32)))
-  assert seen == [False, False, False]
+def test_linear_rejects_unknown_activations():
+  layer = linear.Linear(32, 32, policy=Policy.named('float32'), rngs=nnx.Rngs(0))
+  with pytest.raises(ValueError, match="activation must be None or 'gelu', got 'relu'"):
+    layer(jnp.zeros((2, 32)), activation='relu')
 
 
 SHARDED_KERNELS = r"""

@@ -59,7 +59,8 @@ def test_policy_dtypes():
 def test_bf16_block_keeps_autocast_float32_ops(kernels, monkeypatch):
   """In a bf16 Block, every dot is bf16 x bf16 -> f32; LayerNorm, LayerScale, GELU and the residual are f32.
 
-  With the CPU kernels (ops/cpu_kernels.py, where they run) the 4 Linear layers are its bf16 custom calls.
+  With the CPU kernels (ops/cpu_kernels.py, where they run) the 4 Linear layers are its bf16 custom calls, fc1's
+  with the GELU fused.
   """
   monkeypatch.setenv('VGGT_OCC_CPU_KERNELS', kernels)
   policy = Policy.named('bfloat16')
@@ -78,8 +79,11 @@ def test_bf16_block_keeps_autocast_float32_ops(kernels, monkeypatch):
   assert all(all(t.endswith('xbf16>') for t in types) for types in linears), linears
   assert len(dots) + len(linears) == 6, dots  # qkv, q k^T, p v, proj, fc1, fc2 (head dim 16: XLA attention)
   assert all(a.endswith('xbf16>') and b.endswith('xbf16>') and out.endswith('xf32>') for a, b, out in dots), dots
-  erfs = re.findall(r'chlo.erfc? .*: (tensor<[^>]*>) ->', hlo)  # exact GELU (x/2 erfc(-x/sqrt 2))
-  assert erfs and all(t.endswith('xf32>') for t in erfs), erfs
+  erfs = re.findall(r'chlo.erfc? .*: (tensor<[^>]*>) ->', hlo)  # exact GELU (x/2 (1 + erf(x/sqrt 2)))
+  if linears:  # fused into fc1's kernel, which computes it in float32 (tests/test_cpu_kernels.py)
+    assert not erfs and hlo.count('gelu = true') == 1, erfs
+  else:
+    assert erfs and all(t.endswith('xf32>') for t in erfs), erfs
   rsqrts = re.findall(r'stablehlo.rsqrt .*: (tensor<[^>]*>)', hlo)  # the 4 LayerNorms (norm1, norm2, q, k)
   assert len(rsqrts) == 4 and all(t.endswith('xf32>') for t in rsqrts), rsqrts
 

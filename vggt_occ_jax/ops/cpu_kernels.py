@@ -39,7 +39,7 @@ log = logging.getLogger(__name__)
 
 CSRC = Path(__file__).parent / 'csrc'
 SOURCES = ('attention_cpu.cc', 'linear_cpu.cc')
-HEADERS = ('amx.h',)
+HEADERS = ('amx.h', 'simd_math.h')
 FLAGS = ('-O3', '-std=c++17', '-shared', '-fPIC', '-mavx512f', '-mavx512bw', '-mavx512dq', '-mavx512vl',
          '-mavx512bf16', '-mamx-tile', '-mamx-bf16')
 CPU_FEATURES = ('amx_bf16', 'amx_tile', 'avx512_bf16')
@@ -175,19 +175,23 @@ def supports_attention(dtype, head_dim: int) -> bool:
   return jnp.dtype(dtype).name in ATTENTION_TARGETS and head_dim % 32 == 0 and head_dim <= 256
 
 
-def linear(x: jax.Array, w: jax.Array, bias: jax.Array) -> jax.Array:
+def linear(x: jax.Array, w: jax.Array, bias: jax.Array, *, gelu: bool = False) -> jax.Array:
   """x [M, K], w [K, N], bias [N] (bf16: K and N multiples of 32; float32: N a multiple of 32) -> x w + bias
-  [M, N] in their dtype: for bf16 accumulated and biased in float32, rounded once."""
+  [M, N] in their dtype: for bf16 accumulated and biased in float32, rounded once. ``gelu`` (bf16 only): the
+  exact GELU of that bf16 result, in float32, rounded to bf16 (an MLP's fc1 and activation in one kernel)."""
   require()
   if not supports_linear(x.dtype, *w.shape) or {a.dtype for a in (x, w, bias)} != {x.dtype} or x.ndim != 2:
     raise ValueError(f'linear: expected bf16 (K, N multiples of 32) or float32 (N a multiple of 32) x [M, K], '
                      f'w [K, N], bias [N], got {x.dtype}{list(x.shape)}, {w.dtype}{list(w.shape)}, '
                      f'{bias.dtype}{list(bias.shape)}')
-  target = LINEAR_TARGETS[jnp.dtype(x.dtype).name]
+  if gelu and x.dtype != jnp.bfloat16:
+    raise ValueError(f'linear: gelu=True is a bf16 kernel, got {x.dtype} (apply models/linear.gelu instead)')
+  name = jnp.dtype(x.dtype).name
+  attrs = dict(gelu=bool(gelu)) if name == 'bfloat16' else {}
 
   def kernel(x, w, bias):  # on one device's rows
     out_type = _result(x, (x.shape[0], w.shape[1]), x.dtype, P(_spec(x)[0], None))
-    return jax.ffi.ffi_call(target, out_type, vmap_method='sequential')(x, w, bias)
+    return jax.ffi.ffi_call(LINEAR_TARGETS[name], out_type, vmap_method='sequential')(x, w, bias, **attrs)
 
   mesh = per_device.mesh_of(x)
   rows = per_device.split_spec(mesh, x.shape, (0,))

@@ -14,7 +14,6 @@ from collections.abc import Callable, Sequence
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import nnx
 
 from vggt_occ_jax.models import linear as linear_lib
@@ -40,28 +39,16 @@ class LayerScale(nnx.Module):
     return self.policy.to_float(x) * self.policy.to_float(self.gamma[...])
 
 
-def gelu(x: jax.Array) -> jax.Array:
-  """Exact GELU, x / 2 (1 + erf(x / sqrt 2)), torch's ``nn.GELU()`` formula, in x's dtype.
-
-  ``jax.nn.gelu(approximate=False)`` evaluates the same function through erfc, which XLA:CPU computes 2-3x slower
-  (bench/cpu_ops.py, the bf16 fc1 output of the bench block on one core: 3.7 against 8.2 ms). In float32 both stay
-  within 2 ulps of the float64 function on [-12, 12].
-  """
-  return x * 0.5 * (1.0 + jax.lax.erf(x * np.array(np.sqrt(0.5), x.dtype)))
-
-
 class Mlp(nnx.Module):
   """fc1 -> exact (erf) GELU in the float dtype -> fc2; the result in the compute dtype."""
 
   def __init__(self, dim: int, hidden: int, *, bias: bool, kernel_init, policy: Policy, rngs: nnx.Rngs):
-    self.policy = policy
     kw = dict(use_bias=bias, kernel_init=kernel_init, policy=policy, rngs=rngs)
     self.fc1 = linear_lib.Linear(dim, hidden, **kw)
     self.fc2 = linear_lib.Linear(hidden, dim, **kw)
 
   def __call__(self, x: jax.Array) -> jax.Array:
-    h = gelu(self.policy.to_float(self.fc1(x)))
-    return self.fc2(self.policy.cast(h))
+    return self.fc2(self.fc1(x, activation='gelu'))
 
 
 class Attention(nnx.Module):

@@ -25,12 +25,14 @@
 #include <vector>
 
 #include "amx.h"
+#include "simd_math.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
 
 namespace {
 
+using vggt_occ::Exp;
 using vggt_occ::kTile;
 using vggt_occ::ParallelFor;
 using vggt_occ::RequestAmx;
@@ -39,31 +41,6 @@ constexpr int kQueries = 32;     // queries per bf16 work item: two tile rows
 constexpr int kQueriesF32 = 64;  // queries per float32 work item: each k / v block loaded serves 64 queries
 constexpr int kKeys = 32;     // keys per step: two C tiles of logits, one k-chunk of the p v product
 constexpr int kMaxDim = 256;
-
-// e^x for x <= 0: x = n ln2 + r, |r| <= ln2 / 2, e^r by its Taylor polynomial of degree `Degree`: 7 keeps
-// float32 (~1 ulp; truncation 5e-9 relative), 5 suffices for probabilities rounded to bf16 (2.4e-6 against the
-// rounding's 2^-9 = 2e-3).
-template <int Degree>
-inline __m512 Exp(__m512 x) {
-  static_assert(Degree == 5 || Degree == 7);
-  x = _mm512_max_ps(x, _mm512_set1_ps(-87.0f));
-  const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(x, _mm512_set1_ps(1.44269504f)),
-                                        _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-  __m512 r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), x);
-  r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.12194440e-4f), r);
-  __m512 p = _mm512_set1_ps(1.0f / 120);
-  if constexpr (Degree == 7) {
-    p = _mm512_set1_ps(1.0f / 5040);
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 720));
-    p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 120));
-  }
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 24));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f / 6));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(0.5f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
-  p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(1.0f));
-  return _mm512_scalef_ps(p, n);
-}
 
 struct Dims {
   int64_t batch, queries, keys, heads, dim;

@@ -2,7 +2,8 @@
 // on AVX-512.
 //
 // bf16: x [M, K], w [K, N], bias [N] bf16, K and N multiples of 32 -> y [M, N] bf16 = bf16(x w + bias), the
-// product accumulated in float32, the bias added in float32, one rounding at the end. w is repacked into AMX's
+// product accumulated in float32, the bias added in float32, one rounding at the end; with the `gelu` attribute
+// y = bf16(GELU(that)), the exact GELU in float32 (the MLP's fc1 and activation in one pass over y). w is repacked into AMX's
 // pair-interleaved B-operand tiles ([N / 16][K / 32] tiles of 16 k-pairs x 16 columns), then each item, 32 rows x
 // up to 256 columns of y, runs 2 x 2 C tiles per 32 columns over K in steps of 32 (two A tiles straight from x's
 // rows, two B tiles).
@@ -24,12 +25,14 @@
 #include <vector>
 
 #include "amx.h"
+#include "simd_math.h"
 #include "xla/ffi/api/ffi.h"
 
 namespace ffi = xla::ffi;
 
 namespace {
 
+using vggt_occ::Gelu;
 using vggt_occ::kTile;
 using vggt_occ::ParallelFor;
 using vggt_occ::RequestAmx;
@@ -60,7 +63,7 @@ void PackColumns(const uint16_t* w, int64_t k, int64_t n, int64_t nb, uint16_t* 
 
 // y[m0:m0+rows, n0:n0+cols] for rows <= 32 (x rows read from `x`, zero-padded beyond `rows` by the caller).
 void Block(const uint16_t* x, int64_t x_stride, const uint16_t* wp, const uint16_t* bias, int64_t k, int64_t n,
-           int64_t rows, int64_t n0, int64_t cols, uint16_t* y) {
+           int64_t rows, int64_t n0, int64_t cols, bool gelu, uint16_t* y) {
   alignas(64) float c[kRows * 32];
   const int64_t chunks = k / 32, tile_elems = kTile * 32;
   for (int64_t j0 = n0; j0 < n0 + cols; j0 += 32) {
@@ -83,8 +86,12 @@ void Block(const uint16_t* x, int64_t x_stride, const uint16_t* wp, const uint16
         _mm512_cvtpbh_ps((__m256bh)_mm256_loadu_si256(reinterpret_cast<const __m256i*>(bias + j0 + kTile)));
     for (int64_t m = 0; m < rows; ++m) {
       uint16_t* out = y + m * n + j0;
-      const __m512 lo = _mm512_add_ps(_mm512_load_ps(c + m * 32), bias0);
-      const __m512 hi = _mm512_add_ps(_mm512_load_ps(c + m * 32 + kTile), bias1);
+      __m512 lo = _mm512_add_ps(_mm512_load_ps(c + m * 32), bias0);
+      __m512 hi = _mm512_add_ps(_mm512_load_ps(c + m * 32 + kTile), bias1);
+      if (gelu) {  // of the bf16-rounded output, as the unfused layer computes it
+        lo = Gelu(_mm512_cvtpbh_ps(_mm512_cvtneps_pbh(lo)));
+        hi = Gelu(_mm512_cvtpbh_ps(_mm512_cvtneps_pbh(hi)));
+      }
       _mm256_storeu_si256(reinterpret_cast<__m256i*>(out), (__m256i)_mm512_cvtneps_pbh(lo));
       _mm256_storeu_si256(reinterpret_cast<__m256i*>(out + kTile), (__m256i)_mm512_cvtneps_pbh(hi));
     }
@@ -92,7 +99,7 @@ void Block(const uint16_t* x, int64_t x_stride, const uint16_t* wp, const uint16
 }
 
 ffi::Error LinearBf16Impl(ffi::ThreadPool pool, ffi::Buffer<ffi::BF16> x, ffi::Buffer<ffi::BF16> w,
-                          ffi::Buffer<ffi::BF16> bias, ffi::ResultBuffer<ffi::BF16> y) {
+                          ffi::Buffer<ffi::BF16> bias, bool gelu, ffi::ResultBuffer<ffi::BF16> y) {
   const auto xd = x.dimensions(), wd = w.dimensions(), bd = bias.dimensions();
   if (xd.size() != 2 || wd.size() != 2 || bd.size() != 1 || xd[1] != wd[0] || bd[0] != wd[1]) {
     return ffi::Error::InvalidArgument("linear_cpu: expected x [M, K], w [K, N], bias [N]");
@@ -116,13 +123,13 @@ ffi::Error LinearBf16Impl(ffi::ThreadPool pool, ffi::Buffer<ffi::BF16> x, ffi::B
     const int64_t m0 = (item % row_blocks) * kRows, n0 = (item / row_blocks) * kCols;
     const int64_t rows = std::min<int64_t>(kRows, m - m0), cols = std::min<int64_t>(kCols, n - n0);
     if (rows == kRows) {
-      Block(xp + m0 * k, k, wpack.data(), bp, k, n, rows, n0, cols, yp + m0 * n);
+      Block(xp + m0 * k, k, wpack.data(), bp, k, n, rows, n0, cols, gelu, yp + m0 * n);
       return;
     }
     thread_local std::vector<uint16_t> tail;  // the last rows, zero-padded to 32 (tile loads read 16-row tiles)
     tail.assign(kRows * k, 0);
     std::memcpy(tail.data(), xp + m0 * k, 2 * rows * k);
-    Block(tail.data(), k, wpack.data(), bp, k, n, rows, n0, cols, yp + m0 * n);
+    Block(tail.data(), k, wpack.data(), bp, k, n, rows, n0, cols, gelu, yp + m0 * n);
   });
   return ffi::Error::Success();
 }
@@ -231,6 +238,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(LinearBf16, LinearBf16Impl,
                                   .Arg<ffi::Buffer<ffi::BF16>>()
                                   .Arg<ffi::Buffer<ffi::BF16>>()
                                   .Arg<ffi::Buffer<ffi::BF16>>()
+                                  .Attr<bool>("gelu")
                                   .Ret<ffi::Buffer<ffi::BF16>>());
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(LinearF32, LinearF32Impl,
