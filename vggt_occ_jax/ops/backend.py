@@ -32,13 +32,26 @@ CPU times are the benchmarks' medians on 2 cores.
     | bf16 | 28.5 / 70.6 / 32.2 | 7.2 / 29.1 / 7.2 |
     | float32 | 95.9 / 161.8 / 99.3 | 20.3 / 45.3 / 17.9 |
 
-- bf16 Linear layers (models/linear.py): on CPUs with AMX-BF16 the kernel of ops/cpu_kernels.py ('cpu'), else
-  XLA's bf16 x bf16 -> f32 dot ('xla'; on XLA:CPU through YNNPACK). Same numerics (one bf16 rounding of a float32
-  sum, bias added in float32; VJP through XLA's dots). bench/linear.py, 2 cores, one run (2026-12-20 06:57 UTC,
-  load 1.7-2.0), median ms, kernel / XLA / torch's F.linear on bf16 (oneDNN, 2 threads): bench config qkv
-  [3486, 384] x [384, 1152] 2.2 / 2.9 / 1.3, fc1 x [384, 1536] 2.7 / 4.2 / 1.8, fc2 [3486, 1536] x [1536, 384]
-  2.5 / 3.4 / 2.0, proj 0.9 / 1.2 / 0.4; VGGT-1B fc1 [7806, 1024] x [1024, 4096] 62 / 114 / 49, fc2 46 / 76 / 35.
-  The kernel beats XLA's dot everywhere and loses to oneDNN by 1.25-2.3x (the rest of the forward makes up for it).
+- Linear layers (models/linear.py), bf16 (K, N multiples of 32) and float32 (N a multiple of 32): on CPUs with
+  AMX-BF16 the kernels of ops/cpu_kernels.py ('cpu'; a bf16 fc1 with its GELU fused), else XLA's dot ('xla'; on
+  XLA:CPU through YNNPACK). Same numerics (bf16: one rounding of a float32 sum, bias added in float32; VJPs
+  through XLA's dots). bench/linear.py, 2 cores, one run (2026-12-20 09:07-09:11 UTC, load 1.7-2.1), median ms
+  per call (each with a fresh output), kernel / XLA / torch's F.linear (2 threads; oneDNN for bf16, MKL for
+  float32):
+
+    | [M, K] x [K, N] | bf16 | float32 |
+    |---|---|---|
+    | bench qkv [3486, 384] x [384, 1152] | 2.5 / 4.8 / 1.4 | 10.6 / 11.8 / 10.6 |
+    | bench fc1 [3486, 384] x [384, 1536] | 2.9 / 4.1 / 1.9 | 14.8 / 16.1 / 14.9 |
+    | bench fc2 [3486, 1536] x [1536, 384] | 2.5 / 3.9 / 2.0 | 16.9 / 15.8 / 13.8 |
+    | bench proj [3486, 384] x [384, 384] | 0.9 / 1.4 / 0.6 | 3.9 / 4.6 / 3.9 |
+    | VGGT-1B qkv [7806, 1024] x [1024, 3072] | 41.8 / 83.7 / 32.5 | 191 / 228 / 182 |
+    | VGGT-1B fc1 [7806, 1024] x [1024, 4096] | 58.5 / 111.0 / 42.5 | 241 / 285 / 234 |
+    | VGGT-1B fc2 [7806, 4096] x [4096, 1024] | 43.7 / 64.9 / 35.8 | 233 / 271 / 218 |
+
+  bf16: the kernel beats XLA's dot everywhere and loses to oneDNN by 1.2-1.8x. float32: at torch's (MKL's)
+  speed on the bench config but for fc2, where XLA's dot is 7 % faster, and 3-7 % behind MKL at VGGT-1B's
+  shapes, where it is 16-19 % ahead of XLA's dot.
 
 - depthwise 3x3x3 conv (models/occ/blocks.py), bench/backend_kernels.py, fp32, temp MiB forward / fwd+bwd:
 

@@ -4,8 +4,8 @@ XLA:CPU has no fused attention (its best form, models/vggt/attention.py 'chunked
 of torch's CPU flash-attention kernel on the same cores) and its dots are slower than oneDNN's / MKL's. Here:
 - ``attention``: exact attention, bf16 on AMX tiles (``csrc/attention_cpu.cc``; the numerics of torch's CPU
   flash attention under autocast) and float32 on AVX-512;
-- ``linear``: a Linear layer, bf16 on AMX tiles (autocast's bf16 Linear) and float32 on AVX-512
-  (``csrc/linear_cpu.cc``).
+- ``linear``: a Linear layer, bf16 on AMX tiles (autocast's bf16 Linear; optionally with the exact GELU fused
+  into its epilogue) and float32 on AVX-512 (``csrc/linear_cpu.cc``).
 All of them need a CPU with AMX-BF16 (Intel Sapphire Rapids and later): one library, one check.
 
 The shared library is compiled once per source / flag / jax version into ``$VGGT_OCC_KERNEL_CACHE`` (default

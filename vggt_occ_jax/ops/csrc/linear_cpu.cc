@@ -3,18 +3,18 @@
 //
 // bf16: x [M, K], w [K, N], bias [N] bf16, K and N multiples of 32 -> y [M, N] bf16 = bf16(x w + bias), the
 // product accumulated in float32, the bias added in float32, one rounding at the end; with the `gelu` attribute
-// y = bf16(GELU(that)), the exact GELU in float32 (the MLP's fc1 and activation in one pass over y). w is repacked into AMX's
-// pair-interleaved B-operand tiles ([N / 16][K / 32] tiles of 16 k-pairs x 16 columns), then each item, 32 rows x
-// up to 256 columns of y, runs 2 x 2 C tiles per 32 columns over K in steps of 32 (two A tiles straight from x's
-// rows, two B tiles).
+// y = bf16(GELU(that)), the exact GELU in float32 (an MLP's fc1 and activation in one pass over y). w is repacked
+// into AMX's pair-interleaved B-operand tiles ([N / 16][K / 32] tiles of 16 k-pairs x 16 columns), then each item,
+// 32 rows x up to 256 columns of y, runs 2 x 2 C tiles per 32 columns over K in steps of 32 (two A tiles straight
+// from x's rows, two B tiles).
 //
 // float32: the same shapes, N a multiple of 32 (K any) -> y = x w + bias, each entry one FMA chain over K
 // started from the bias. A GotoBLAS-style GEMM: w is repacked into [N / 32] panels of K x 32 (one cache-line
 // pair per k), each item takes 56 rows of x, transposes them into 4 panels of K x 14, and runs every w panel
 // over them with 14 x 32 register blocks (28 accumulators; 14 broadcasts and 2 loads per 28 FMAs). The item's
 // x panels (56 x K) stay in L2 across the w panels, each w panel in L1 / L2 across the 4 x panels; K is not
-// split, so y is written once. On 2 Sapphire Rapids cores: 290-315 GFLOP/s at VGGT-1B's shapes against XLA's
-// dot's 245-275 (bench/linear.py).
+// split, so y is written once. 2 Sapphire Rapids cores, bench/linear.py: 257-281 GFLOP/s at VGGT-1B's shapes
+// against XLA's dot's 215-242 and MKL's 269-301.
 //
 // Items run on XLA's intra-op thread pool.
 
