@@ -43,6 +43,11 @@ constexpr int kF32Rows = 14;  // float32: rows of a register block
 constexpr int kF32Cols = 32;  // float32: columns of a register block, two vectors
 constexpr int kF32Panels = 4;  // float32: register-block rows per item (56 rows of y)
 
+// Whether x, w, bias are [M, K], [K, N], [N] (both kernels' operands).
+bool LinearShapes(ffi::Span<const int64_t> x, ffi::Span<const int64_t> w, ffi::Span<const int64_t> bias) {
+  return x.size() == 2 && w.size() == 2 && bias.size() == 1 && x[1] == w[0] && bias[0] == w[1];
+}
+
 // Columns [16 nb, 16 nb + 16) of w [K, N] -> K / 32 B tiles: row r of tile c holds rows 32 c + 2r and
 // 32 c + 2r + 1 of those columns, interleaved.
 void PackColumns(const uint16_t* w, int64_t k, int64_t n, int64_t nb, uint16_t* out) {
@@ -101,7 +106,7 @@ void Block(const uint16_t* x, int64_t x_stride, const uint16_t* wp, const uint16
 ffi::Error LinearBf16Impl(ffi::ThreadPool pool, ffi::Buffer<ffi::BF16> x, ffi::Buffer<ffi::BF16> w,
                           ffi::Buffer<ffi::BF16> bias, bool gelu, ffi::ResultBuffer<ffi::BF16> y) {
   const auto xd = x.dimensions(), wd = w.dimensions(), bd = bias.dimensions();
-  if (xd.size() != 2 || wd.size() != 2 || bd.size() != 1 || xd[1] != wd[0] || bd[0] != wd[1]) {
+  if (!LinearShapes(xd, wd, bd)) {
     return ffi::Error::InvalidArgument("linear_cpu: expected x [M, K], w [K, N], bias [N]");
   }
   const int64_t m = xd[0], k = xd[1], n = wd[1];
@@ -153,9 +158,12 @@ void PackF32Columns(const float* w, int64_t k, int64_t n, int64_t jp, float* out
 // Rows [r0, r0 + 14) of x [M, K] -> one panel [K][14], rows past M as zeros.
 void PackF32Rows(const float* x, int64_t m, int64_t k, int64_t r0, float* out) {
   for (int i = 0; i < kF32Rows; ++i) {
-    const float* src = x + (r0 + i) * k;
-    const bool valid = r0 + i < m;
-    for (int64_t r = 0; r < k; ++r) out[r * kF32Rows + i] = valid ? src[r] : 0.0f;
+    if (r0 + i >= m) {
+      for (int64_t r = 0; r < k; ++r) out[r * kF32Rows + i] = 0.0f;
+      continue;
+    }
+    const float* src = x + (r0 + i) * k;  // formed only for rows that exist
+    for (int64_t r = 0; r < k; ++r) out[r * kF32Rows + i] = src[r];
   }
 }
 
@@ -191,7 +199,7 @@ void F32Block(int64_t k, const float* __restrict a, const float* __restrict b, c
 ffi::Error LinearF32Impl(ffi::ThreadPool pool, ffi::Buffer<ffi::F32> x, ffi::Buffer<ffi::F32> w,
                          ffi::Buffer<ffi::F32> bias, ffi::ResultBuffer<ffi::F32> y) {
   const auto xd = x.dimensions(), wd = w.dimensions(), bd = bias.dimensions();
-  if (xd.size() != 2 || wd.size() != 2 || bd.size() != 1 || xd[1] != wd[0] || bd[0] != wd[1]) {
+  if (!LinearShapes(xd, wd, bd)) {
     return ffi::Error::InvalidArgument("linear_cpu float32: expected x [M, K], w [K, N], bias [N]");
   }
   const int64_t m = xd[0], k = xd[1], n = wd[1];
